@@ -1,0 +1,1 @@
+"""SLAM room: frontend tracking, GTSAM backend, evo evaluation. Never imports torch."""

@@ -1,0 +1,33 @@
+"""Shared fixtures. Real TUM data is found through one setting, ``TRUST3R_DATA``
+(default ``../shared/data`` next to the repository); tests that need it skip with the
+reason when it is absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+DATA_ENV = "TRUST3R_DATA"
+
+
+def shared_data_root() -> Path:
+    return Path(os.environ.get(DATA_ENV, str(REPO.parent / "shared" / "data"))).resolve()
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    root = shared_data_root()
+    if not (root / "tum").is_dir():
+        pytest.skip(f"real TUM data not found at {root} (set {DATA_ENV} to its folder)")
+    return root
+
+
+@pytest.fixture(scope="session")
+def rpy_dir(data_root) -> Path:
+    path = data_root / "tum" / "rgbd_dataset_freiburg1_rpy_first200"
+    if not path.is_dir():
+        pytest.skip(f"fr1_rpy subset not found at {path} (set {DATA_ENV})")
+    return path

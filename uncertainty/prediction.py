@@ -1,0 +1,94 @@
+"""``Prediction``: a per-pixel pointmap with its uncertainty, the interface between
+predictors (sensor model, .npz files, the embedded Trust3R network) and the SLAM frontend.
+
+numpy only, so that other backends can consume it without torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uncertainty.errors import UncertaintyError
+
+#: Per-pixel fields that ``Prediction.sample`` can gather, with their trailing shapes.
+POINT_FIELDS: dict[str, tuple[int, ...]] = {
+    "points": (3,),
+    "conf": (),
+    "kappa": (),
+    "nu": (),
+    "L": (3, 3),
+    "cov": (3, 3),
+    "var": (),
+}
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Pointmap and uncertainty of one frame, in that frame's own camera coordinates.
+
+    Attributes:
+        points: (H, W, 3) float32, metres, OpenCV camera frame (x right, y down, z fwd).
+        valid: (H, W) bool, pixels whose point may be used.
+        conf: (H, W) float32 >= 1 DUSt3R-style confidence, or None.
+        kappa: (H, W) float32 > 0, NIW precision scaling of the mean, or None.
+        nu: (H, W) float32 > 4, NIW degrees of freedom (d = 3), or None.
+        L: (H, W, 3, 3) float32 lower-triangular Cholesky factor of the NIW scale
+            Psi = L L^T (m^2), or None.
+        cov: (H, W, 3, 3) float32 covariance of the point (m^2) for sources that are not
+            evidential (sensor noise model, heteroscedastic head), or None.
+        var: (H, W) float32 isotropic per-coordinate variance (m^2) of a Gaussian head, or None.
+        source: name of the predictor that made it.
+    """
+
+    points: np.ndarray
+    valid: np.ndarray
+    conf: np.ndarray | None = None
+    kappa: np.ndarray | None = None
+    nu: np.ndarray | None = None
+    L: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    var: np.ndarray | None = None
+    source: str = ""
+
+    def __post_init__(self):
+        pts = np.asarray(self.points)
+        if pts.ndim != 3 or pts.shape[2] != 3:
+            raise UncertaintyError(f"Prediction.points: expected (H, W, 3), got {pts.shape}")
+        hw = pts.shape[:2]
+        if np.asarray(self.valid).shape != hw:
+            raise UncertaintyError(
+                f"Prediction.valid: expected {hw}, got {np.asarray(self.valid).shape}"
+            )
+        for name, tail in POINT_FIELDS.items():
+            value = getattr(self, name)
+            if value is None or name == "points":
+                continue
+            if np.asarray(value).shape != hw + tail:
+                raise UncertaintyError(
+                    f"Prediction.{name}: expected {hw + tail}, got {np.asarray(value).shape}"
+                )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.points.shape[:2])
+
+    @property
+    def has_niw(self) -> bool:
+        return self.kappa is not None and self.nu is not None and self.L is not None
+
+    def sample(self, v: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Gather every available per-pixel field at integer pixel rows ``v`` and columns ``u``.
+
+        Returns a dict with the ``POINT_FIELDS`` keys that are present, each (N, ...) float64,
+        plus ``valid`` (N,) bool; the layout ``uncertainty.weights.compute`` consumes.
+        """
+        v = np.asarray(v, dtype=np.intp)
+        u = np.asarray(u, dtype=np.intp)
+        out: dict[str, np.ndarray] = {"valid": np.asarray(self.valid)[v, u]}
+        for name in POINT_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = np.asarray(value)[v, u].astype(np.float64)
+        return out
