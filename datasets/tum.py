@@ -1,0 +1,694 @@
+"""TUM RGB-D sequences and trajectories (Sturm et al., IROS 2012).
+
+A sequence folder holds ``rgb.txt`` and ``depth.txt`` (``timestamp filename`` per line),
+optionally ``groundtruth.txt`` and ``camera.yaml``, and the PNGs they list. ``TumSequence``
+associates rgb and depth exactly as the benchmark's ``associate.py`` does and reads images
+only when a frame is asked for.
+
+Trajectory files hold ``t tx ty tz qx qy qz qw`` per line (seconds, metres, Hamilton unit
+quaternion, scalar last) for ``T_w_c``, camera-to-world with OpenCV camera axes; in memory
+poses are (N, 4, 4) float64 matrices.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from datasets.camera import CameraIntrinsics, intrinsics_for_sequence, load_intrinsics
+from datasets.errors import (
+    AssociationError,
+    DatasetError,
+    DatasetFileNotFoundError,
+    ImageError,
+    ParseError,
+    TimestampError,
+)
+from datasets.frame import Frame
+
+logger = logging.getLogger(__name__)
+
+MAX_DIFFERENCE = 0.02  # s, TUM associate.py default
+CAMERA_FILE = "camera.yaml"
+TRAJECTORY_HEADER = "# timestamp tx ty tz qx qy qz qw"
+_TIME_FORMAT = "%.6f"
+_NUMBER_FORMAT = "%.9g"
+_TIME_DECIMALS = 6
+_QUAT_MIN_NORM = 1e-6
+_ROTATION_TOL = 1e-6  # max |R^T R - I| accepted when writing poses
+
+
+# --------------------------------------------------------------------------- list files
+
+
+def _read_lines(path: Path) -> list[str]:
+    """Text lines of ``path`` (UTF-8), with DatasetErrors for missing/undecodable files."""
+    if not path.is_file():
+        raise DatasetFileNotFoundError(f"file not found: {path}")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DatasetFileNotFoundError(f"cannot read {path}: {exc}") from exc
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line_no = data[: exc.start].count(b"\n") + 1
+        raise ParseError(path, line_no, f"not UTF-8 text ({exc.reason})") from None
+    # associate.py splits on "\n" only; str.splitlines would also split on \x1c, \u2028, ...
+    return text.split("\n")
+
+
+def _tokens(line: str) -> list[str] | None:
+    """Fields of one line as associate.py sees them (commas and any whitespace separate);
+    None for blank lines and comments (first non-blank character '#')."""
+    fields = line.replace(",", " ").split()
+    if not fields or fields[0].startswith("#"):
+        return None
+    return fields
+
+
+def _show(line: str, limit: int = 80) -> str:
+    text = line.strip()
+    return repr(text if len(text) <= limit else text[:limit] + "...")
+
+
+def _parse_number(path: Path, line_no: int, line: str, token: str, what: str) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise ParseError(
+            path, line_no, f"{what} {token!r} is not a number in {_show(line)}"
+        ) from None
+    if not np.isfinite(value):
+        raise ParseError(path, line_no, f"{what} must be finite, got {token!r} in {_show(line)}")
+    return value
+
+
+def _check_increasing(path: Path, times: Sequence[float], line_nos: Sequence[int]) -> None:
+    for k in range(1, len(times)):
+        if times[k] == times[k - 1]:
+            raise TimestampError(
+                f"{path} line {line_nos[k]}: duplicate timestamp {times[k]!r} "
+                f"(also on line {line_nos[k - 1]}); timestamps must be strictly increasing"
+            )
+        if times[k] < times[k - 1]:
+            raise TimestampError(
+                f"{path} line {line_nos[k]}: timestamp {times[k]!r} is earlier than "
+                f"{times[k - 1]!r} on line {line_nos[k - 1]}; timestamps must be "
+                "strictly increasing"
+            )
+
+
+def read_file_list(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """Parse a TUM image list (``rgb.txt``, ``depth.txt``): ``timestamp filename`` per line.
+
+    Fields may be separated by spaces, tabs or commas; blank lines and lines starting with
+    ``#`` are skipped (as in TUM's ``associate.py``).
+
+    Returns:
+        timestamps: (N,) float64 seconds, strictly increasing.
+        filenames: N strings, relative to the list's folder as written in the file.
+
+    Raises:
+        DatasetFileNotFoundError: no such file.
+        ParseError: a line is not ``timestamp filename`` (names file, line and text).
+        TimestampError: timestamps are not strictly increasing (names file and line).
+    """
+    path = Path(path)
+    times: list[float] = []
+    names: list[str] = []
+    line_nos: list[int] = []
+    for line_no, line in enumerate(_read_lines(path), start=1):
+        fields = _tokens(line)
+        if fields is None:
+            continue
+        if len(fields) != 2:
+            raise ParseError(
+                path, line_no, f"expected 'timestamp filename', got {_show(line)}"
+            )
+        times.append(_parse_number(path, line_no, line, fields[0], "timestamp"))
+        names.append(fields[1])
+        line_nos.append(line_no)
+    _check_increasing(path, times, line_nos)
+    return np.asarray(times, dtype=np.float64), names
+
+
+# --------------------------------------------------------------------------- association
+
+
+def associate(
+    first: np.ndarray,
+    second: np.ndarray,
+    *,
+    offset: float = 0.0,
+    max_difference: float = MAX_DIFFERENCE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match two time-stamp lists exactly as TUM's ``associate.py`` does.
+
+    All candidate pairs (a, b) with ``|a - (b + offset)| < max_difference`` are sorted by
+    (difference, a, b) -- Python's tuple order in associate.py -- and taken greedily when
+    neither a nor b is used yet; the result is sorted by a. Candidates come from
+    ``searchsorted`` windows, so memory and time are O(N + M + candidates), not O(N M).
+
+    Args:
+        first: (N,) float64 seconds, strictly increasing (e.g. rgb).
+        second: (M,) float64 seconds, strictly increasing (e.g. depth).
+        offset: seconds added to ``second`` before comparing.
+        max_difference: seconds, strict upper bound on the difference.
+
+    Returns:
+        (i, j): (P,) int64 indices into ``first`` and ``second``, ``i`` increasing.
+    """
+    a = np.asarray(first, dtype=np.float64).reshape(-1)
+    b = np.asarray(second, dtype=np.float64).reshape(-1)
+    if not (np.isfinite(offset) and np.isfinite(max_difference)):
+        raise DatasetError(
+            f"offset and max_difference must be finite, got {offset!r}, {max_difference!r}"
+        )
+    empty = np.zeros(0, dtype=np.int64)
+    if a.size == 0 or b.size == 0 or max_difference <= 0.0:
+        return empty, empty
+    shifted = b + offset  # the same float expression as associate.py's (b + offset)
+    order = np.argsort(shifted, kind="stable")
+    shifted_sorted = shifted[order]
+    # Windows twice as wide as needed, so float rounding of a +- max_difference cannot drop
+    # a pair; the exact predicate below decides.
+    lo = np.searchsorted(shifted_sorted, a - 2.0 * max_difference, side="left")
+    hi = np.searchsorted(shifted_sorted, a + 2.0 * max_difference, side="right")
+    counts = hi - lo
+    total = int(counts.sum())
+    if total == 0:
+        return empty, empty
+    cand_i = np.repeat(np.arange(a.size), counts)
+    run_start = np.repeat(np.cumsum(counts) - counts, counts)
+    cand_j = order[np.repeat(lo, counts) + (np.arange(total) - run_start)]
+    diff = np.abs(a[cand_i] - (b[cand_j] + offset))
+    keep = diff < max_difference
+    cand_i, cand_j, diff = cand_i[keep], cand_j[keep], diff[keep]
+    ranked = np.lexsort((b[cand_j], a[cand_i], diff))
+    used_i = np.zeros(a.size, dtype=bool)
+    used_j = np.zeros(b.size, dtype=bool)
+    match_i: list[int] = []
+    match_j: list[int] = []
+    for i, j in zip(cand_i[ranked].tolist(), cand_j[ranked].tolist()):
+        if not used_i[i] and not used_j[j]:
+            used_i[i] = used_j[j] = True
+            match_i.append(i)
+            match_j.append(j)
+    i_arr = np.asarray(match_i, dtype=np.int64)
+    j_arr = np.asarray(match_j, dtype=np.int64)
+    by_first = np.argsort(a[i_arr], kind="stable")
+    return i_arr[by_first], j_arr[by_first]
+
+
+# --------------------------------------------------------------------------- trajectories
+
+
+def _quat_to_matrix(t_xyz: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(t_xyz), 1, 1))
+    if len(t_xyz):
+        T[:, :3, :3] = Rotation.from_quat(q_xyzw).as_matrix()
+        T[:, :3, 3] = t_xyz
+    return T
+
+
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: ``t tx ty tz qx qy qz qw`` per line (spaces, tabs or commas).
+
+    Quaternions are normalised on reading; one with norm < 1e-6 is an error.
+
+    Returns:
+        timestamps: (N,) float64 seconds, strictly increasing.
+        T_w_c: (N, 4, 4) float64 camera-to-world poses (N may be 0 for an empty file).
+
+    Raises:
+        DatasetFileNotFoundError, ParseError (not 8 finite numbers, degenerate quaternion;
+        names file, line and text), TimestampError (not strictly increasing).
+    """
+    path = Path(path)
+    rows: list[list[float]] = []
+    line_nos: list[int] = []
+    for line_no, line in enumerate(_read_lines(path), start=1):
+        fields = _tokens(line)
+        if fields is None:
+            continue
+        if len(fields) != 8:
+            raise ParseError(
+                path, line_no,
+                f"expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {len(fields)} "
+                f"fields in {_show(line)}",
+            )
+        row = [_parse_number(path, line_no, line, tok, "value") for tok in fields]
+        q_norm = float(np.linalg.norm(row[4:]))
+        if q_norm < _QUAT_MIN_NORM:
+            raise ParseError(
+                path, line_no, f"quaternion norm {q_norm:.3g} < {_QUAT_MIN_NORM:g} in {_show(line)}"
+            )
+        rows.append(row)
+        line_nos.append(line_no)
+    data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+    _check_increasing(path, data[:, 0].tolist(), line_nos)
+    q = data[:, 4:] / np.linalg.norm(data[:, 4:], axis=1, keepdims=True)
+    return data[:, 0].copy(), _quat_to_matrix(data[:, 1:4], q)
+
+
+def _validate_poses(timestamps, T_w_c, *, what: str) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(timestamps, dtype=np.float64).reshape(-1)
+    T = np.asarray(T_w_c, dtype=np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] != t.shape[0]:
+        raise DatasetError(
+            f"{what}: expected timestamps (N,) and T_w_c (N, 4, 4), got {t.shape} and {T.shape}"
+        )
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(T))):
+        raise DatasetError(f"{what}: timestamps and poses must be finite")
+    R = T[:, :3, :3]
+    ortho_err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(initial=0.0)
+    bottom_err = np.abs(T[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    if ortho_err > _ROTATION_TOL or bottom_err > 0.0 or np.any(np.linalg.det(R) <= 0.0):
+        raise DatasetError(
+            f"{what}: poses must be rigid transforms (R^T R = I within {_ROTATION_TOL:g}, "
+            f"det R = +1, last row 0 0 0 1); max |R^T R - I| = {ortho_err:.3g}"
+        )
+    written = np.round(t, _TIME_DECIMALS)
+    bad = np.flatnonzero(np.diff(written) <= 0.0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        raise TimestampError(
+            f"{what}: timestamps must be strictly increasing at {_TIME_DECIMALS} decimals; "
+            f"pose {k} has t={t[k]!r} after t={t[k - 1]!r}"
+        )
+    return t, T
+
+
+def _format_lines(t: np.ndarray, T: np.ndarray) -> str:
+    if len(t) == 0:
+        return ""
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()  # x, y, z, w
+    q = np.where(q[:, 3:4] < 0.0, -q, q)  # q and -q are the same rotation; write qw >= 0
+    n = _NUMBER_FORMAT
+    fmt = " ".join([_TIME_FORMAT] + [n] * 7)
+    return "".join(
+        fmt % (ti, *Ti[:3, 3], *qi) + "\n" for ti, Ti, qi in zip(t.tolist(), T, q.tolist())
+    )
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to a temp file in ``path``'s folder, fsync, then ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_trajectory(path: str | Path, timestamps: np.ndarray, T_w_c: np.ndarray) -> None:
+    """Write poses atomically as a TUM trajectory ``t tx ty tz qx qy qz qw``.
+
+    Time is written with 6 decimals, other numbers with 9 significant digits; quaternions
+    get qw >= 0. The file appears complete or not at all (temp file in the same folder,
+    fsync, ``os.replace``).
+
+    Args:
+        path: output file; parent folders are created.
+        timestamps: (N,) seconds, strictly increasing after rounding to 6 decimals.
+        T_w_c: (N, 4, 4) camera-to-world rigid transforms.
+
+    Raises:
+        DatasetError: shapes, non-finite values or non-rigid poses; TimestampError: order.
+    """
+    path = Path(path)
+    t, T = _validate_poses(timestamps, T_w_c, what=str(path))
+    _atomic_write_text(path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
+
+
+class TrajectoryWriter:
+    """Incremental TUM trajectory writer; the file is a valid trajectory at every moment.
+
+    The file is created atomically with its header; each ``append`` writes one complete
+    line in one write and flushes it, so a reader (or a crash) never sees a partial pose.
+    ``rewrite`` atomically replaces the whole file (e.g. after a loop closure).
+
+    Example:
+        >>> with TrajectoryWriter("est.txt") as w:  # doctest: +SKIP
+        ...     w.append(0.0, np.eye(4))
+    """
+
+    def __init__(self, path: str | Path, *, fsync: bool = False):
+        """Create (or truncate) ``path``. ``fsync``: also fsync after every append."""
+        self.path = Path(path)
+        self._fsync = fsync
+        self._last_t: float | None = None
+        self._count = 0
+        _atomic_write_text(self.path, TRAJECTORY_HEADER + "\n")
+        self._file = open(self.path, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
+
+    @property
+    def count(self) -> int:
+        """Number of poses in the file."""
+        return self._count
+
+    def _require_open(self) -> None:
+        if self._file is None or self._file.closed:
+            raise DatasetError(f"{self.path}: trajectory writer is closed")
+
+    def append(self, timestamp: float, T_w_c: np.ndarray) -> None:
+        """Append one pose. ``timestamp`` seconds, later than the last one (at 6 decimals);
+        ``T_w_c`` (4, 4) camera-to-world."""
+        self._require_open()
+        t, T = _validate_poses([timestamp], np.asarray(T_w_c)[None], what=str(self.path))
+        if self._last_t is not None and round(t[0], _TIME_DECIMALS) <= self._last_t:
+            raise TimestampError(
+                f"{self.path}: timestamp {t[0]!r} is not after the last written "
+                f"{self._last_t!r} (strictly increasing at {_TIME_DECIMALS} decimals)"
+            )
+        self._file.write(_format_lines(t, T))
+        self._file.flush()
+        if self._fsync:
+            os.fsync(self._file.fileno())
+        self._last_t = round(float(t[0]), _TIME_DECIMALS)
+        self._count += 1
+
+    def flush(self) -> None:
+        """Flush and fsync what has been appended."""
+        self._require_open()
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def rewrite(self, timestamps: np.ndarray, T_w_c: np.ndarray) -> None:
+        """Atomically replace the file's poses with (N,) ``timestamps`` and (N, 4, 4)
+        ``T_w_c``; later appends continue after the last of them."""
+        self._require_open()
+        t, T = _validate_poses(timestamps, T_w_c, what=str(self.path))
+        _atomic_write_text(self.path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
+        self._file.close()
+        self._file = open(self.path, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
+        self._last_t = round(float(t[-1]), _TIME_DECIMALS) if len(t) else None
+        self._count = len(t)
+
+    def close(self) -> None:
+        if self._file is not None and not self._file.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- interpolation
+
+
+def interpolate_poses(
+    gt_t: np.ndarray, gt_T: np.ndarray, query_t: np.ndarray, max_gap: float = 0.1
+) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolate poses at query times: linear translation, slerp rotation.
+
+    Rule: a query equal to a sample time returns that sample. Otherwise it needs samples
+    ``gt_t[k] < t < gt_t[k + 1]`` with ``gt_t[k + 1] - gt_t[k] <= max_gap``; queries
+    outside ``[gt_t[0], gt_t[-1]]`` or inside a longer gap are not ok. Rotation follows the
+    geodesic ``R_k exp(alpha log(R_k^T R_k+1))``, which is slerp of the quaternions.
+
+    Args:
+        gt_t: (M,) float64 seconds, strictly increasing.
+        gt_T: (M, 4, 4) float64 poses (e.g. ``T_w_c``).
+        query_t: (Q,) float64 seconds, any order.
+        max_gap: seconds, largest bracketing interval that may be interpolated.
+
+    Returns:
+        poses: (Q, 4, 4) float64; NaN where not ok.
+        ok: (Q,) bool.
+    """
+    gt_t = np.asarray(gt_t, dtype=np.float64).reshape(-1)
+    gt_T = np.asarray(gt_T, dtype=np.float64)
+    q = np.asarray(query_t, dtype=np.float64).reshape(-1)
+    if gt_T.shape != (gt_t.size, 4, 4):
+        raise DatasetError(
+            f"interpolate_poses: expected gt_t (M,) and gt_T (M, 4, 4), got {gt_t.shape} "
+            f"and {gt_T.shape}"
+        )
+    if gt_t.size > 1 and np.any(np.diff(gt_t) <= 0.0):
+        raise TimestampError("interpolate_poses: gt_t must be strictly increasing")
+    poses = np.full((q.size, 4, 4), np.nan)
+    ok = np.zeros(q.size, dtype=bool)
+    if gt_t.size == 0 or q.size == 0:
+        return poses, ok
+    k = np.searchsorted(gt_t, q, side="left")  # gt_t[k-1] < q <= gt_t[k]
+    exact = (k < gt_t.size) & (gt_t[np.minimum(k, gt_t.size - 1)] == q)
+    poses[exact] = gt_T[k[exact]]
+    ok[exact] = True
+    inside = ~exact & (k > 0) & (k < gt_t.size) & np.isfinite(q)
+    idx = np.flatnonzero(inside)
+    k1 = k[idx]
+    k0 = k1 - 1
+    gap_ok = (gt_t[k1] - gt_t[k0]) <= max_gap
+    idx, k0, k1 = idx[gap_ok], k0[gap_ok], k1[gap_ok]
+    if idx.size:
+        alpha = (q[idx] - gt_t[k0]) / (gt_t[k1] - gt_t[k0])
+        R0, R1 = gt_T[k0, :3, :3], gt_T[k1, :3, :3]
+        rel = Rotation.from_matrix(np.swapaxes(R0, 1, 2) @ R1).as_rotvec()
+        R = R0 @ Rotation.from_rotvec(alpha[:, None] * rel).as_matrix()
+        out = np.tile(np.eye(4), (idx.size, 1, 1))
+        out[:, :3, :3] = R
+        out[:, :3, 3] = (1.0 - alpha)[:, None] * gt_T[k0, :3, 3] + alpha[:, None] * gt_T[k1, :3, 3]
+        poses[idx] = out
+        ok[idx] = True
+    return poses, ok
+
+
+# --------------------------------------------------------------------------- sequence
+
+
+def _resolve_camera(path: Path, intrinsics) -> tuple[CameraIntrinsics, str]:
+    if isinstance(intrinsics, CameraIntrinsics):
+        return intrinsics, "argument"
+    if intrinsics is not None:
+        return load_intrinsics(intrinsics), str(intrinsics)
+    camera_file = path / CAMERA_FILE
+    if camera_file.is_file():
+        return load_intrinsics(camera_file), str(camera_file)
+    camera, known = intrinsics_for_sequence(path.name)
+    return camera, "folder name" if known else "TUM default"
+
+
+class TumSequence:
+    """Lazy, streaming reader of a TUM RGB-D sequence folder.
+
+    Images are read when a frame is indexed and never cached, so memory does not grow with
+    the number of frames read. Frame order: associated (rgb, depth) pairs sorted by rgb
+    time, then ``[::stride][:max_frames]``.
+
+    Camera: ``intrinsics`` (a ``CameraIntrinsics`` or an override file path), else
+    ``camera.yaml`` in the folder, else the Freiburg camera the folder name names, else
+    TUM's default with a warning. Images must have the camera's width and height.
+    ``undistort`` remaps to the same pinhole K (rgb bilinear, depth nearest; pixels that
+    fall outside the source become 0); ``resize=(width, height)`` then resizes (rgb
+    INTER_AREA, depth nearest) and scales K (see ``CameraIntrinsics.scaled``).
+
+    Ground truth (``groundtruth.txt``, optional) is interpolated at each rgb time with
+    ``interpolate_poses(max_gap=gt_max_gap)``; ``Frame.T_w_c`` is None where that is not ok.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        intrinsics: CameraIntrinsics | str | Path | None = None,
+        undistort: bool = False,
+        resize: tuple[int, int] | None = None,
+        max_frames: int | None = None,
+        stride: int = 1,
+        offset: float = 0.0,
+        max_difference: float = MAX_DIFFERENCE,
+        gt_max_gap: float = 0.1,
+    ):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise DatasetFileNotFoundError(f"TUM sequence folder not found: {self.path}")
+        if int(stride) < 1:
+            raise DatasetError(f"stride must be >= 1, got {stride}")
+        if max_frames is not None and int(max_frames) < 0:
+            raise DatasetError(f"max_frames must be >= 0 or None, got {max_frames}")
+        if not (np.isfinite(max_difference) and max_difference > 0.0):
+            raise DatasetError(f"max_difference must be a positive number, got {max_difference}")
+
+        self.raw_camera, camera_source = _resolve_camera(self.path, intrinsics)
+        self.undistort = bool(undistort)
+        camera = self.raw_camera.undistorted() if self.undistort else self.raw_camera
+        self._resize = None
+        if resize is not None:
+            w, h = (int(x) for x in resize)
+            if (w, h) != (camera.width, camera.height):
+                self._resize = (w, h)
+                camera = camera.scaled(w, h)
+        self.camera: CameraIntrinsics = camera
+        self._maps = None
+        if self.undistort and self.raw_camera.has_distortion:
+            raw = self.raw_camera
+            # Computed once; float maps keep sub-pixel accuracy (CV_16SC2 rounds to 1/32 px).
+            self._maps = cv2.initUndistortRectifyMap(
+                raw.K, np.asarray(raw.dist), None, raw.K, (raw.width, raw.height), cv2.CV_32FC1
+            )
+
+        rgb_list, depth_list = self.path / "rgb.txt", self.path / "depth.txt"
+        rgb_t, rgb_names = read_file_list(rgb_list)
+        depth_t, depth_names = read_file_list(depth_list)
+        for lst, times in ((rgb_list, rgb_t), (depth_list, depth_t)):
+            if times.size == 0:
+                raise ParseError(lst, None, "lists no images")
+        i, j = associate(rgb_t, depth_t, offset=offset, max_difference=max_difference)
+        if i.size == 0:
+            raise AssociationError(
+                f"{self.path}: no rgb/depth pairs within {max_difference} s (offset {offset} s): "
+                f"rgb.txt spans [{rgb_t[0]:.6f}, {rgb_t[-1]:.6f}] ({rgb_t.size} stamps), "
+                f"depth.txt spans [{depth_t[0]:.6f}, {depth_t[-1]:.6f}] ({depth_t.size} stamps)"
+            )
+        i, j = i[:: int(stride)], j[:: int(stride)]
+        if max_frames is not None:
+            i, j = i[: int(max_frames)], j[: int(max_frames)]
+        self._rgb_t, self._depth_t = rgb_t[i], depth_t[j]
+        self._rgb_files = [rgb_names[k] for k in i.tolist()]
+        self._depth_files = [depth_names[k] for k in j.tolist()]
+        self._rgb_t.setflags(write=False)
+
+        self._gt = None
+        self._T_w_c = None
+        gt_file = self.path / "groundtruth.txt"
+        if gt_file.is_file():
+            gt_t, gt_T = read_trajectory(gt_file)
+            if gt_t.size == 0:
+                logger.warning("%s has no poses; frames get no ground truth", gt_file)
+            else:
+                gt_t.setflags(write=False)
+                gt_T.setflags(write=False)
+                self._gt = (gt_t, gt_T)
+                poses, ok = interpolate_poses(gt_t, gt_T, self._rgb_t, max_gap=gt_max_gap)
+                self._T_w_c = [poses[k] if ok[k] else None for k in range(len(ok))]
+        logger.info(
+            "%s: %d frames (of %d rgb, %d depth), camera from %s, ground truth: %s",
+            self.name, len(self), rgb_t.size, depth_t.size, camera_source,
+            "yes" if self._gt is not None else "no",
+        )
+
+    # -- metadata
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """(N,) float64 rgb time stamps, seconds, of the frames (read-only)."""
+        return self._rgb_t
+
+    @property
+    def depth_timestamps(self) -> np.ndarray:
+        """(N,) float64 time stamps, seconds, of the associated depth images."""
+        return self._depth_t.copy()
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 intrinsics of the frames as returned (after undistort/resize)."""
+        return self.camera.K
+
+    @property
+    def has_groundtruth(self) -> bool:
+        return self._gt is not None
+
+    @property
+    def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(timestamps (M,) float64 s, T_w_c (M, 4, 4) float64) of groundtruth.txt, all of
+        it (not cut to the frames), read-only; None without ground truth."""
+        return self._gt
+
+    def __len__(self) -> int:
+        return len(self._rgb_files)
+
+    def __repr__(self) -> str:
+        return f"TumSequence({str(self.path)!r}, frames={len(self)}, camera={self.camera})"
+
+    # -- frames
+
+    def __iter__(self) -> Iterator[Frame]:
+        for k in range(len(self)):
+            yield self[k]
+
+    def __getitem__(self, index: int) -> Frame:
+        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
+            raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
+        n = len(self)
+        k = int(index) + n if index < 0 else int(index)
+        if not 0 <= k < n:
+            raise IndexError(f"frame index {index} out of range for {n} frames")
+        rgb_path = self.path / self._rgb_files[k]
+        depth_path = self.path / self._depth_files[k]
+        bgr = self._read_image(rgb_path, channels=3, dtype=np.uint8, what="rgb")
+        raw = self._read_image(depth_path, channels=1, dtype=np.uint16, what="depth")
+        if self._maps is not None:
+            bgr = cv2.remap(bgr, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            raw = cv2.remap(raw, *self._maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        if self._resize is not None:
+            bgr = cv2.resize(bgr, self._resize, interpolation=cv2.INTER_AREA)
+            # NEAREST_EXACT samples floor((u' + 0.5) s), the pixel under u''s centre; plain
+            # INTER_NEAREST samples floor(u' s), off by up to a pixel from the K adjustment.
+            raw = cv2.resize(raw, self._resize, interpolation=cv2.INTER_NEAREST_EXACT)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        depth = np.divide(raw, np.float32(self.camera.depth_scale), dtype=np.float32)
+        valid_fraction = float(np.count_nonzero(raw)) / raw.size
+        if valid_fraction == 0.0:
+            logger.warning("%s frame %d: depth %s has no valid pixel", self.name, k, depth_path)
+        return Frame(
+            index=k,
+            timestamp=float(self._rgb_t[k]),
+            rgb=rgb,
+            depth=depth,
+            K=self.camera.K,
+            T_w_c=None if self._T_w_c is None or self._T_w_c[k] is None else self._T_w_c[k].copy(),
+            depth_timestamp=float(self._depth_t[k]),
+            rgb_path=str(rgb_path),
+            depth_path=str(depth_path),
+            depth_valid_fraction=valid_fraction,
+        )
+
+    def _read_image(self, path: Path, *, channels: int, dtype, what: str) -> np.ndarray:
+        """Read a PNG unchanged and check channels, dtype and the camera's size."""
+        if not path.is_file():
+            raise DatasetFileNotFoundError(f"{what} image not found: {path}")
+        try:
+            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        except cv2.error as exc:
+            raise ImageError(f"{path}: cannot decode {what} image: {exc}") from None
+        if image is None:
+            raise ImageError(f"{path}: cannot decode {what} image (corrupt or not an image)")
+        got_channels = 1 if image.ndim == 2 else image.shape[2]
+        if got_channels != channels:
+            raise ImageError(
+                f"{path}: {what} image must have {channels} channel(s), got {got_channels}"
+            )
+        if image.dtype != dtype:
+            raise ImageError(
+                f"{path}: {what} image must be {np.dtype(dtype).name}, got {image.dtype.name}"
+                + (" (TUM depth is 16-bit PNG)" if what == "depth" else "")
+            )
+        h, w = image.shape[:2]
+        cam = self.raw_camera
+        if (w, h) != (cam.width, cam.height):
+            raise ImageError(
+                f"{path}: {what} image is {w}x{h}, camera expects {cam.width}x{cam.height}"
+            )
+        return image

@@ -1,0 +1,154 @@
+"""Compare weighting schemes on the same frames: one SLAM run per scheme, evo scores,
+a table, JSON and plots. Callable without the command line (``run_tum.py`` wraps it).
+
+Output layout under ``out_dir``::
+
+    <scheme>/trajectory.txt   TUM format, every frame (written during the run, then optimised)
+    results.json              per scheme: ate_rmse, rpe_trans_rmse, fps, keyframes, ... (atomic,
+                              rewritten after each scheme so an interrupted run keeps the rest)
+    results.md                the comparison table
+    trajectories.png, ate_over_time.png, schemes.png
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slam.errors import SlamError
+from slam.pipeline import PipelineConfig, RunResult, run_slam, with_scheme
+from uncertainty import weights as uweights
+from uncertainty.errors import UnknownNameError
+
+log = logging.getLogger(__name__)
+
+TABLE_COLUMNS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse", "rpe_trans_rmse_per_s", "fps",
+                 "keyframes", "loop_closures", "lost_frames")
+
+
+@dataclass(frozen=True)
+class SchemeRun:
+    scheme: str
+    result: RunResult
+    metrics: dict
+
+
+def scheme_fields(name: str) -> tuple[str, ...]:
+    """Per-point prediction fields the weighting scheme ``name`` needs."""
+    if name not in uweights.SCHEMES:
+        raise UnknownNameError("weighting scheme", name, uweights.SCHEMES)
+    scheme = uweights.SCHEMES[name]
+    return tuple(getattr(scheme, "fields", getattr(scheme, "requires", ())))
+
+
+def compatible_schemes(prediction) -> list[str]:
+    """Names of the schemes whose required fields ``prediction`` provides."""
+    present = {k for k in ("points", "conf", "kappa", "nu", "L", "cov", "var")
+               if getattr(prediction, k, None) is not None}
+    out = []
+    for name in uweights.SCHEMES:
+        needed = set(scheme_fields(name))
+        if name == "hetero":
+            ok = "var" in present or "cov" in present
+        else:
+            ok = needed <= present
+        if ok:
+            out.append(name)
+    return out
+
+
+def check_schemes(schemes: Sequence[str], prediction) -> None:
+    """Raise a clear error if a requested scheme cannot run on this predictor's output."""
+    ok = compatible_schemes(prediction)
+    for name in schemes:
+        scheme_fields(name)  # unknown name -> error listing valid names
+        if name not in ok:
+            raise SlamError(
+                f"scheme {name!r} needs fields {list(scheme_fields(name))} that predictor "
+                f"{prediction.source!r} does not provide; schemes it supports: {', '.join(ok)}"
+            )
+
+
+def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | Path, *,
+                   config: PipelineConfig | None = None,
+                   progress_factory: Callable[[str, int], Callable] | None = None,
+                   sequence_name: str = "") -> dict[str, dict]:
+    """Run every scheme in ``schemes`` on ``sequence`` and write the comparison to ``out_dir``.
+
+    Args:
+        sequence: a ``datasets.tum.TumSequence`` (re-iterable; ground truth optional).
+        predictor: ``predict(frame) -> Prediction``.
+        schemes: weighting scheme names (``uncertainty.weights.SCHEMES``).
+        out_dir: output folder (created).
+        config: pipeline configuration; the scheme is substituted per run.
+        progress_factory: ``(scheme, n_frames) -> callback(count, result)`` for progress bars,
+            returning an object with ``close()`` optional.
+    Returns:
+        scheme -> metrics dict (the content of results.json's "schemes").
+    """
+    from slam import evaluation, plotting
+    from slam.results_io import write_json_atomic, write_text_atomic
+
+    config = config or PipelineConfig()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    first = predictor.predict(sequence[0])
+    check_schemes(schemes, first)
+    gt = sequence.groundtruth if getattr(sequence, "has_groundtruth", False) else None
+    results: dict[str, dict] = {}
+    runs: dict[str, SchemeRun] = {}
+    header = {"sequence": sequence_name or str(getattr(sequence, "path", "")),
+              "frames": len(sequence), "predictor": getattr(predictor, "name", ""),
+              "tracking_resolution": list(sequence.camera.width_height)
+              if hasattr(sequence.camera, "width_height")
+              else [int(first.points.shape[1]), int(first.points.shape[0])]}
+    for scheme in schemes:
+        cb = progress_factory(scheme, len(sequence)) if progress_factory else None
+        try:
+            res = run_slam(sequence, predictor, with_scheme(config, scheme),
+                           trajectory_path=out_dir / scheme / "trajectory.txt", progress=cb)
+        finally:
+            if cb is not None and hasattr(cb, "close"):
+                cb.close()
+        metrics = {"fps": res.fps, "keyframes": res.keyframes,
+                   "loop_closures": res.loop_closures, "frames": len(res.timestamps),
+                   "lost_frames": sum(e.kind == "lost" for e in res.events),
+                   "recoveries": [e.frame_index for e in res.events if e.kind == "recovered"],
+                   "seconds": res.seconds}
+        if gt is not None:
+            tm = evaluation.evaluate(res.timestamps, res.T_w_c, gt[0], gt[1])
+            metrics.update(tm.to_dict())
+            runs[scheme] = SchemeRun(scheme, res, metrics | {"_tm": tm})
+        else:
+            runs[scheme] = SchemeRun(scheme, res, metrics)
+        results[scheme] = metrics
+        write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
+        log.info("%s: %s", scheme, {k: metrics.get(k) for k in TABLE_COLUMNS})
+    table = evaluation.results_table_markdown(
+        results, columns=[c for c in TABLE_COLUMNS if any(c in r for r in results.values())])
+    write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{table}\n")
+    if gt is not None and runs:
+        _plots(out_dir, gt, runs, results, plotting)
+    return results
+
+
+def _plots(out_dir: Path, gt, runs: dict[str, SchemeRun], results, plotting) -> None:
+    gt_xyz = np.asarray(gt[1])[:, :3, 3]
+    estimates, times, errors = {}, {}, {}
+    for name, run in runs.items():
+        tm = run.metrics.get("_tm")
+        if tm is None:
+            continue
+        estimates[name] = np.asarray(tm.est_xyz_aligned)
+        times[name] = np.asarray(tm.timestamps) - float(tm.timestamps[0])
+        errors[name] = np.asarray(tm.ate_errors)
+        gt_xyz = np.asarray(tm.gt_xyz)
+    plotting.plot_trajectories(out_dir / "trajectories.png", gt_xyz, estimates,
+                               title="estimates (SE(3)-aligned) over ground truth")
+    plotting.plot_error_over_time(out_dir / "ate_over_time.png", times, errors)
+    plotting.plot_scheme_bars(out_dir / "schemes.png", results,
+                              metrics=("ate_rmse", "rpe_trans_rmse"))

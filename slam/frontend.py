@@ -1,0 +1,384 @@
+"""Frame-to-keyframe tracking with per-point uncertainty weights.
+
+The frontend estimates ``T_i_j`` (frame j's points into keyframe i) by weighted Gauss-Newton
+on point-to-point residuals ``r = T_i_j p_j - q_i`` found by dense projective data association
+(project frame j's points with the current estimate into keyframe i, take i's point at that
+pixel, reject by distance and normal compatibility), coarse to fine on a pixel subsample. The
+per-pair 3x3 information comes from ``uncertainty.weights.compute`` with a scheme chosen by
+name. A sparse ORB match with PnP-RANSAC (OpenCV) initialises large motions and recovers from
+tracking loss.
+
+Association covariance. Projective association pairs a point with the keyframe point that
+happens to fall on the same pixel, not with the same surface point: the correspondence error
+lies in the keyframe surface's tangent plane and is of the order of the inter-frame motion,
+independent of the weighting scheme. The frontend models it as an extra covariance
+``tangent_sigma^2 (I - n n^T)`` (n: the keyframe normal) added to the scheme's pair
+covariance, ``W = (info_scheme^-1 + tangent_sigma^2 (I - n n^T))^-1``. With
+``tangent_sigma = 0`` this is the plain point-to-point problem; as it grows, the residual's
+tangential part is discounted and the problem tends to point-to-plane ICP (Chen & Medioni
+1992). It is applied identically for every scheme, so comparisons between schemes stay fair.
+
+Tangent vectors follow GTSAM: ``xi = [omega, v]``, right perturbation ``T <- T exp(xi)``, so
+``d r / d xi = R_i_j [-[p_j]_x, I]`` and the returned 6x6 information is in GTSAM's order.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from slam.geometry import se3_exp, se3_inv, skew
+from slam.types import Correspondences
+from uncertainty import weights as uweights
+from uncertainty.errors import UnknownNameError
+from uncertainty.prediction import Prediction
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackingLevel:
+    stride: int  # pixel subsample step at the tracking resolution
+    max_dist: float  # metres; association gate on ||T p - q||
+    iterations: int
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    scheme: str = "sensor"  # weighting scheme name, see uncertainty.weights.SCHEMES
+    scheme_options: tuple[tuple[str, object], ...] = ()  # extra keyword options of the scheme
+    levels: tuple[TrackingLevel, ...] = (
+        TrackingLevel(stride=8, max_dist=0.20, iterations=8),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=6),
+        TrackingLevel(stride=2, max_dist=0.04, iterations=4),
+    )
+    max_normal_angle_deg: float = 40.0  # association gate on normal compatibility
+    tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
+    robust: str = "huber"  # "huber" | "cauchy" | "none": IRLS on the whitened residual norm
+    robust_k: float = 1.345  # in units of the robust (MAD) scale of the whitened norms
+    min_depth: float = 0.3  # metres
+    min_inliers: int = 150  # fewer associated inliers means tracking failure
+    min_inlier_fraction: float = 0.35  # of the valid samples at the finest level
+    max_condition: float = 1e7  # of the 6x6 Hessian (translation part scaled to metres)
+    convergence_eps: float = 1e-6  # stop a level when ||xi|| falls below this
+    # keyframe selection
+    kf_min_overlap: float = 0.70  # new keyframe when the inlier fraction drops below this
+    kf_max_translation: float = 0.15  # metres
+    kf_max_rotation_deg: float = 12.0
+    # sparse initialisation / recovery (ORB + PnP-RANSAC)
+    orb_features: int = 800
+    pnp_reprojection_px: float = 3.0
+    pnp_min_inliers: int = 25
+    sparse_always: bool = False  # run the sparse initialiser on every frame, not only on failure
+
+
+@dataclass
+class Keyframe:
+    """A keyframe's data needed for tracking against it and for loop verification.
+
+    Attributes:
+        kf_id: keyframe id (the backend's key index).
+        frame_index, timestamp: the frame it was made from.
+        pred: its Prediction at the tracking resolution (own camera frame).
+        normals: (H, W, 3) float32 unit normals facing the camera, 0 where undefined.
+        K: (3, 3) intrinsics at the tracking resolution.
+        kp_uv: (M, 2) float64 pixel positions of ORB keypoints with depth.
+        kp_xyz: (M, 3) float64 3D points (own camera frame) of those keypoints.
+        kp_desc: (M, 32) uint8 ORB descriptors of those keypoints.
+    """
+
+    kf_id: int
+    frame_index: int
+    timestamp: float
+    pred: Prediction
+    normals: np.ndarray
+    K: np.ndarray
+    kp_uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    kp_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    kp_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Outcome of aligning a frame j to a keyframe i.
+
+    Attributes:
+        T_i_j: (4, 4) float64 estimate (frame-j points into keyframe i).
+        info: (6, 6) Gauss-Newton information of ``T_i_j`` in GTSAM order [omega, v].
+        corr: final inlier correspondences with their square-root information.
+        n_inliers: number of inlier pairs at the finest level.
+        inlier_fraction: inliers / valid samples at the finest level (overlap proxy).
+        condition: condition number of the 6x6 Hessian (metres/radians scaled).
+        rmse: metres, RMS point-to-point residual of the inliers.
+        ok: passed the tracking-quality tests.
+        used_sparse: the ORB/PnP initialiser provided the starting point.
+    """
+
+    T_i_j: np.ndarray
+    info: np.ndarray
+    corr: Correspondences | None
+    n_inliers: int
+    inlier_fraction: float
+    condition: float
+    rmse: float
+    ok: bool
+    used_sparse: bool = False
+
+
+def compute_normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per-pixel normals of an organised pointmap by central-difference cross products.
+
+    Args:
+        points: (H, W, 3) camera-frame points (metres).
+        valid: (H, W) bool.
+    Returns:
+        (H, W, 3) float32 unit normals oriented towards the camera (n . p < 0), zeros where
+        a neighbour is missing.
+    """
+    P = points.astype(np.float32)
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1, :] = P[2:, :] - P[:-2, :]
+    ok = np.zeros_like(valid)
+    ok[1:-1, 1:-1] = (
+        valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    )
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=-1)
+    ok &= norm > 1e-12
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-12)[..., None], 0.0)
+    flip = (n * P).sum(-1) > 0
+    n[flip] *= -1.0
+    return n.astype(np.float32)
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
+
+
+class SparseMatcher:
+    """ORB features (OpenCV) lifted to 3D with the pointmap, matched by Hamming distance."""
+
+    def __init__(self, n_features: int = 800):
+        self.orb = cv2.ORB_create(nfeatures=n_features, scaleFactor=1.2, nlevels=6,
+                                  edgeThreshold=15, patchSize=15, fastThreshold=10)
+        self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+
+    def detect(self, rgb: np.ndarray, pred: Prediction):
+        """Keypoints with valid 3D points. Returns (uv (M,2), xyz (M,3), desc (M,32))."""
+        kps, desc = self.orb.detectAndCompute(_gray(rgb), None)
+        if desc is None or len(kps) == 0:
+            return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 32), np.uint8)
+        uv = np.array([kp.pt for kp in kps], dtype=np.float64)
+        H, W = pred.valid.shape
+        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+        ok = pred.valid[vi, ui]
+        xyz = pred.points[vi, ui].astype(np.float64)
+        return uv[ok], xyz[ok], desc[ok]
+
+    def match(self, desc_a: np.ndarray, desc_b: np.ndarray) -> np.ndarray:
+        """(K, 2) index pairs (a, b) of cross-checked matches."""
+        if len(desc_a) < 2 or len(desc_b) < 2:
+            return np.zeros((0, 2), dtype=int)
+        matches = self.matcher.match(desc_a, desc_b)
+        return np.array([(m.queryIdx, m.trainIdx) for m in matches], dtype=int).reshape(-1, 2)
+
+    def pnp(self, kf: Keyframe, uv_j: np.ndarray, desc_j: np.ndarray, K: np.ndarray,
+            reprojection_px: float, min_inliers: int) -> tuple[np.ndarray | None, int]:
+        """PnP-RANSAC of keyframe 3D points against frame-j pixels -> (T_i_j or None, inliers)."""
+        pairs = self.match(kf.kp_desc, desc_j)
+        if len(pairs) < max(min_inliers, 6):
+            return None, 0
+        obj = kf.kp_xyz[pairs[:, 0]].astype(np.float64)
+        img = uv_j[pairs[:, 1]].astype(np.float64)
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj, img, K.astype(np.float64), None, iterationsCount=200,
+            reprojectionError=reprojection_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        )
+        n_in = 0 if inliers is None else len(inliers)
+        if not ok or n_in < min_inliers:
+            return None, n_in
+        idx = inliers[:, 0]
+        rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K.astype(np.float64), None,
+                                          rvec, tvec)
+        T_j_i = np.eye(4)
+        T_j_i[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T_j_i[:3, 3] = tvec.ravel()
+        return se3_inv(T_j_i), n_in
+
+
+class Tracker:
+    """Weighted projective ICP of frames against keyframes (see module docstring)."""
+
+    def __init__(self, config: FrontendConfig | None = None):
+        self.config = config or FrontendConfig()
+        self.sparse = SparseMatcher(self.config.orb_features)
+        if self.config.scheme not in uweights.SCHEMES:  # fail early, listing valid names
+            raise UnknownNameError("weighting scheme", self.config.scheme, uweights.SCHEMES)
+
+    # -- keyframes -------------------------------------------------------------------------
+    def make_keyframe(self, kf_id: int, frame_index: int, timestamp: float, rgb: np.ndarray,
+                      pred: Prediction, K: np.ndarray) -> Keyframe:
+        normals = compute_normals(pred.points, pred.valid)
+        uv, xyz, desc = self.sparse.detect(rgb, pred)
+        return Keyframe(kf_id=kf_id, frame_index=frame_index, timestamp=timestamp, pred=pred,
+                        normals=normals, K=np.asarray(K, np.float64), kp_uv=uv, kp_xyz=xyz,
+                        kp_desc=desc)
+
+    def needs_keyframe(self, result: TrackResult) -> bool:
+        c = self.config
+        t = float(np.linalg.norm(result.T_i_j[:3, 3]))
+        angle = np.degrees(np.arccos(np.clip((np.trace(result.T_i_j[:3, :3]) - 1) / 2, -1, 1)))
+        return (not result.ok or result.inlier_fraction < c.kf_min_overlap
+                or t > c.kf_max_translation or angle > c.kf_max_rotation_deg)
+
+    # -- tracking --------------------------------------------------------------------------
+    def track(self, kf: Keyframe, pred_j: Prediction, rgb_j: np.ndarray,
+              T_i_j_init: np.ndarray) -> TrackResult:
+        """Align frame j (``pred_j``, ``rgb_j``) to keyframe ``kf`` from ``T_i_j_init``.
+
+        Tries the dense alignment from the motion-model guess; when it fails the quality
+        tests (or ``sparse_always``), the ORB/PnP initialiser proposes another start and
+        the better-scoring result is kept.
+        """
+        c = self.config
+        normals_j = compute_normals(pred_j.points, pred_j.valid)
+        best = self.align(kf, pred_j, normals_j, T_i_j_init)
+        if best.ok and not c.sparse_always:
+            return best
+        uv, _, desc = self.sparse.detect(rgb_j, pred_j)
+        T_sparse, n_pnp = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
+                                          c.pnp_min_inliers)
+        if T_sparse is None:
+            return best
+        alt = self.align(kf, pred_j, normals_j, T_sparse)
+        alt = TrackResult(**{**alt.__dict__, "used_sparse": True})
+        if (alt.ok and not best.ok) or (alt.ok == best.ok and alt.n_inliers > best.n_inliers):
+            log.debug("sparse initialiser used (%d PnP inliers)", n_pnp)
+            return alt
+        return best
+
+    def align(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray,
+              T_i_j_init: np.ndarray) -> TrackResult:
+        """Coarse-to-fine weighted Gauss-Newton from ``T_i_j_init`` (no fallback)."""
+        c = self.config
+        T = np.array(T_i_j_init, dtype=np.float64)
+        last = None
+        for level in c.levels:
+            for _ in range(level.iterations):
+                system = self._linearise(kf, pred_j, normals_j, T, level)
+                if system is None:
+                    break
+                H, b = system["H"], system["b"]
+                try:
+                    xi = -np.linalg.solve(H + 1e-9 * np.eye(6), b)
+                except np.linalg.LinAlgError:
+                    break
+                T = T @ se3_exp(xi)
+                if np.linalg.norm(xi) < c.convergence_eps:
+                    break
+        last = self._linearise(kf, pred_j, normals_j, T, c.levels[-1], keep_corr=True)
+        if last is None:
+            return TrackResult(T_i_j=T, info=np.zeros((6, 6)), corr=None, n_inliers=0,
+                               inlier_fraction=0.0, condition=np.inf, rmse=np.inf, ok=False)
+        H = last["H"]
+        # Condition with translation in metres and rotation in radians over a ~1 m lever arm.
+        eig = np.linalg.eigvalsh(0.5 * (H + H.T))
+        condition = float(eig[-1] / max(eig[0], 1e-300)) if eig[-1] > 0 else np.inf
+        n_in = int(last["n_inliers"])
+        frac = float(last["inlier_fraction"])
+        ok = n_in >= c.min_inliers and frac >= c.min_inlier_fraction and condition < c.max_condition
+        return TrackResult(T_i_j=T, info=0.5 * (H + H.T), corr=last["corr"], n_inliers=n_in,
+                           inlier_fraction=frac, condition=condition, rmse=float(last["rmse"]),
+                           ok=bool(ok))
+
+    def _linearise(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray,
+                   T_i_j: np.ndarray, level: TrackingLevel, keep_corr: bool = False):
+        c = self.config
+        Hh, Ww = pred_j.valid.shape
+        s = level.stride
+        vv, uu = np.mgrid[s // 2:Hh:s, s // 2:Ww:s]
+        vv, uu = vv.ravel(), uu.ravel()
+        sel = pred_j.valid[vv, uu] & (pred_j.points[vv, uu, 2] > c.min_depth)
+        vv, uu = vv[sel], uu[sel]
+        n_samples = len(vv)
+        if n_samples < 6:
+            return None
+        p = pred_j.points[vv, uu].astype(np.float64)
+        R, t = T_i_j[:3, :3], T_i_j[:3, 3]
+        y = p @ R.T + t
+        K = kf.K
+        z = y[:, 2]
+        front = z > c.min_depth
+        zs = np.where(front, z, 1.0)
+        ui = np.round(K[0, 0] * y[:, 0] / zs + K[0, 2]).astype(np.int64)
+        vi = np.round(K[1, 1] * y[:, 1] / zs + K[1, 2]).astype(np.int64)
+        Hk, Wk = kf.pred.valid.shape
+        inside = front & (ui >= 0) & (ui < Wk) & (vi >= 0) & (vi < Hk)
+        ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
+        q = kf.pred.points[vi, ui].astype(np.float64)
+        n_i = kf.normals[vi, ui].astype(np.float64)
+        n_j = normals_j[vv, uu].astype(np.float64) @ R.T
+        r = y - q
+        dist = np.linalg.norm(r, axis=1)
+        cos_max = np.cos(np.radians(c.max_normal_angle_deg))
+        has_n = (np.abs(n_i).sum(1) > 0) & (np.abs(n_j).sum(1) > 0)
+        m = inside & kf.pred.valid[vi, ui] & (dist < level.max_dist) & has_n
+        m &= (n_i * n_j).sum(1) > cos_max
+        if m.sum() < 6:
+            return None
+        idx = np.nonzero(m)[0]
+        pred_p = pred_j.sample(vv[idx], uu[idx])
+        pred_q = kf.pred.sample(vi[idx], ui[idx])
+        res = uweights.compute(c.scheme, R, pred_p, pred_q, residual=r[idx],
+                               **dict(c.scheme_options))
+        W = np.asarray(res.info, dtype=np.float64)
+        good = np.asarray(res.valid, dtype=bool) & np.isfinite(W).all(axis=(1, 2))
+        if c.tangent_sigma > 0:
+            W = _add_tangent_covariance(W, n_i[idx], c.tangent_sigma, good)
+        idx, W, r_in, p_in = idx[good], W[good], r[idx][good], p[idx][good]
+        if len(idx) < 6:
+            return None
+        # IRLS on the whitened (Mahalanobis) residual norm with a robust MAD scale.
+        e = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r_in, W, r_in), 0.0))
+        if c.robust != "none":
+            scale = 1.4826 * np.median(e) + 1e-12
+            k = c.robust_k * scale
+            if c.robust == "huber":
+                w_rob = np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
+            elif c.robust == "cauchy":
+                w_rob = 1.0 / (1.0 + (e / k) ** 2)
+            else:
+                raise ValueError(f"unknown robust kernel {c.robust!r}; valid: huber, cauchy, none")
+            W = W * w_rob[:, None, None]
+        # J = R [-[p]x, I];  H = sum J^T W J,  b = sum J^T W r
+        J = np.empty((len(idx), 3, 6))
+        J[:, :, :3] = -R @ skew(p_in)
+        J[:, :, 3:] = R
+        WJ = W @ J
+        H = np.einsum("nki,nkj->ij", J, WJ)
+        b = np.einsum("nki,nk->i", WJ, r_in)
+        out = {"H": H, "b": b, "n_inliers": len(idx), "inlier_fraction": len(idx) / n_samples,
+               "rmse": float(np.sqrt(np.mean(np.sum(r_in**2, axis=1))))}
+        if keep_corr:
+            out["corr"] = Correspondences(p_j=p_in, q_i=y[idx][good] - r_in,
+                                          sqrt_info=uweights.sqrt_information(W))
+        return out
+
+
+def _add_tangent_covariance(info: np.ndarray, n: np.ndarray, sigma: float,
+                            good: np.ndarray) -> np.ndarray:
+    """``(info^-1 + sigma^2 (I - n n^T))^-1`` for rows where ``good``; others unchanged (0)."""
+    out = np.zeros_like(info)
+    if not good.any():
+        return out
+    cov = np.linalg.inv(info[good] + 1e-18 * np.eye(3))
+    nn = n[good]
+    cov = cov + sigma**2 * (np.eye(3) - nn[:, :, None] * nn[:, None, :])
+    out[good] = np.linalg.inv(cov)
+    return out

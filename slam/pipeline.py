@@ -1,0 +1,312 @@
+"""One SLAM run over a sequence: predict, track against keyframes, build and optimise the
+GTSAM keyframe graph with loop closures, and write the trajectory as it goes.
+
+Every frame gets a pose ``T_w_c = T_w_kf @ T_kf_c`` relative to the keyframe it was tracked
+against, so optimising the keyframes moves every frame. The trajectory file is appended after
+each frame (the current estimate; a valid TUM file at all times) and rewritten atomically with
+the optimised poses at the end.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import tracemalloc
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from datasets.frame import Frame
+from slam.backend import BackendConfig, PoseGraph
+from slam.frontend import FrontendConfig, Keyframe, Tracker, TrackResult
+from slam.geometry import pose_distance, se3_inv
+from slam.types import Constraint
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    enabled: bool = True
+    max_dist: float = 0.6  # metres between keyframe position estimates
+    max_angle_deg: float = 40.0
+    min_gap: int = 6  # keyframes between the pair
+    max_candidates: int = 3  # nearest candidates verified per new keyframe
+    min_matches: int = 40  # ORB cross-checked matches (appearance test)
+    min_inlier_fraction: float = 0.5  # dense verification
+    max_rmse: float = 0.03  # metres, dense verification
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    lost_sigma_rot: float = 0.2  # rad; weak prior edge bridging a tracking loss
+    lost_sigma_trans: float = 0.2  # metres
+    track_memory: bool = False  # record the peak traced memory (slow; benchmarks only)
+
+
+@dataclass(frozen=True)
+class TrackingEvent:
+    """Something the user should know about a frame: loss, recovery, loop closure."""
+
+    frame_index: int
+    timestamp: float
+    kind: str  # "lost" | "recovered" | "sparse_init" | "loop" | "empty_depth"
+    message: str
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """Result of ``run_slam``.
+
+    Attributes:
+        timestamps: (N,) float64 seconds of every frame processed.
+        T_w_c: (N, 4, 4) float64 final (optimised) camera-to-world poses.
+        keyframe_poses: kf_id -> (4, 4) optimised T_w_c.
+        keyframes, loop_closures: counts.
+        seconds: wall time of the run; fps = N / seconds.
+        frame_seconds: (N,) per-frame processing time (prediction + tracking + backend).
+        events: tracking events in order.
+        peak_memory_mb: peak traced Python memory if requested, else None.
+    """
+
+    timestamps: np.ndarray
+    T_w_c: np.ndarray
+    keyframe_poses: dict[int, np.ndarray]
+    keyframes: int
+    loop_closures: int
+    seconds: float
+    frame_seconds: np.ndarray
+    events: tuple[TrackingEvent, ...]
+    peak_memory_mb: float | None = None
+
+    @property
+    def fps(self) -> float:
+        return float(len(self.timestamps) / self.seconds) if self.seconds > 0 else float("nan")
+
+
+class _Writer:
+    """Incremental TUM writer when a path is given, else a no-op."""
+
+    def __init__(self, path):
+        self._w = None
+        if path is not None:
+            from datasets.tum import TrajectoryWriter
+
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            self._w = TrajectoryWriter(path)
+            self._w.__enter__()
+
+    def append(self, t, T):
+        if self._w is not None:
+            self._w.append(t, T)
+
+    def finish(self, ts, Ts):
+        if self._w is not None:
+            self._w.rewrite(ts, Ts)
+            self._w.__exit__(None, None, None)
+
+    def abort(self):
+        if self._w is not None:
+            self._w.__exit__(None, None, None)
+
+
+def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None = None, *,
+             trajectory_path: str | Path | None = None,
+             progress: Callable[[int, TrackResult | None], None] | None = None) -> RunResult:
+    """Track ``frames`` with ``predictor``'s pointmaps and uncertainty; see module docstring.
+
+    Args:
+        frames: iterable of ``Frame`` (e.g. a ``datasets.tum.TumSequence``), in time order.
+        predictor: object with ``predict(frame) -> Prediction``.
+        config: pipeline configuration (scheme name in ``config.frontend.scheme``).
+        trajectory_path: TUM file written incrementally and finally after optimisation.
+        progress: called after each frame with (frame count, tracking result or None).
+    """
+    config = config or PipelineConfig()
+    tracker = Tracker(config.frontend)
+    graph = PoseGraph(config.backend)
+    writer = _Writer(trajectory_path)
+    if config.track_memory:
+        tracemalloc.start()
+
+    stamps: list[float] = []
+    anchors: list[tuple[int, np.ndarray]] = []  # (kf_id, T_kf_c) per frame
+    frame_seconds: list[float] = []
+    events: list[TrackingEvent] = []
+    keyframes: dict[int, Keyframe] = {}
+    kf: Keyframe | None = None
+    T_w_prev = T_w_prevprev = None
+    lost = False
+    t_start = time.perf_counter()
+
+    def event(frame, kind, message):
+        events.append(TrackingEvent(frame.index, frame.timestamp, kind, message))
+        (log.warning if kind in ("lost", "empty_depth") else log.info)(
+            "frame %d (t=%.3f): %s", frame.index, frame.timestamp, message)
+
+    def add_keyframe(frame, pred, T_w_c):
+        kf_id = len(keyframes)
+        new = tracker.make_keyframe(kf_id, frame.index, frame.timestamp, frame.rgb, pred, frame.K)
+        keyframes[kf_id] = new
+        graph.add_keyframe(kf_id, T_w_c)
+        return new
+
+    try:
+        for frame in frames:
+            t0 = time.perf_counter()
+            pred = predictor.predict(frame)
+            n_valid = int(pred.valid.sum())
+            result = None
+            if kf is None:
+                if n_valid < config.frontend.min_inliers:
+                    event(frame, "empty_depth",
+                          f"only {n_valid} valid points; waiting for a frame to start on")
+                    T_w_c = np.eye(4)
+                    stamps.append(frame.timestamp)
+                    anchors.append((-1, T_w_c))
+                    frame_seconds.append(time.perf_counter() - t0)
+                    writer.append(frame.timestamp, T_w_c)
+                    if progress:
+                        progress(len(stamps), None)
+                    continue
+                kf = add_keyframe(frame, pred, np.eye(4))
+                graph.update()
+                T_w_c = np.eye(4)
+                T_kf_c = np.eye(4)
+            else:
+                T_w_kf = graph.pose(kf.kf_id)
+                if T_w_prev is not None and T_w_prevprev is not None:
+                    T_w_pred = T_w_prev @ (se3_inv(T_w_prevprev) @ T_w_prev)
+                else:
+                    T_w_pred = T_w_prev if T_w_prev is not None else T_w_kf
+                T_kf_pred = se3_inv(T_w_kf) @ T_w_pred
+                if n_valid < config.frontend.min_inliers:
+                    event(frame, "empty_depth",
+                          f"only {n_valid} valid points; pose from the motion model")
+                    result = None
+                else:
+                    result = tracker.track(kf, pred, frame.rgb, T_kf_pred)
+                if result is not None and result.ok:
+                    if lost:
+                        event(frame, "recovered",
+                              f"tracking recovered against keyframe {kf.kf_id} "
+                              f"({result.n_inliers} inliers"
+                              f"{', sparse init' if result.used_sparse else ''})")
+                        lost = False
+                    T_kf_c = result.T_i_j
+                    T_w_c = T_w_kf @ T_kf_c
+                    if tracker.needs_keyframe(result):
+                        new = add_keyframe(frame, pred, T_w_c)
+                        graph.add_constraint(Constraint(
+                            i=kf.kf_id, j=new.kf_id, T_i_j=result.T_i_j, info=result.info,
+                            corr=result.corr, kind="odometry",
+                            inlier_fraction=result.inlier_fraction))
+                        _close_loops(tracker, graph, keyframes, new, config.loops, frame, event)
+                        graph.update()
+                        kf = new
+                        T_w_c = graph.pose(kf.kf_id)
+                        T_kf_c = np.eye(4)
+                else:
+                    T_kf_c = T_kf_pred
+                    T_w_c = T_w_pred
+                    if not lost:
+                        why = ("no depth" if result is None else
+                               f"{result.n_inliers} inliers, overlap {result.inlier_fraction:.2f}, "
+                               f"condition {result.condition:.1e}")
+                        event(frame, "lost", f"tracking lost against keyframe {kf.kf_id} ({why}); "
+                                             "pose from the motion model")
+                    lost = True
+                    if n_valid >= config.frontend.min_inliers:
+                        # Restart on this frame: a new keyframe bridged by a weak motion-model edge.
+                        new = add_keyframe(frame, pred, T_w_c)
+                        info = np.diag([1 / config.lost_sigma_rot**2] * 3
+                                       + [1 / config.lost_sigma_trans**2] * 3)
+                        graph.add_constraint(Constraint(i=kf.kf_id, j=new.kf_id, T_i_j=T_kf_pred,
+                                                        info=info, corr=None, kind="odometry",
+                                                        inlier_fraction=0.0))
+                        _close_loops(tracker, graph, keyframes, new, config.loops, frame, event)
+                        graph.update()
+                        kf = new
+                        T_kf_c = np.eye(4)
+                        T_w_c = graph.pose(kf.kf_id)
+                        event(frame, "recovered", f"tracking restarted on new keyframe {kf.kf_id}")
+                        lost = False
+                if result is not None and result.used_sparse and result.ok:
+                    event(frame, "sparse_init", "ORB/PnP initialisation used")
+            T_w_prevprev, T_w_prev = T_w_prev, T_w_c
+            stamps.append(frame.timestamp)
+            anchors.append((kf.kf_id, T_kf_c))
+            frame_seconds.append(time.perf_counter() - t0)
+            writer.append(frame.timestamp, T_w_c)
+            if progress:
+                progress(len(stamps), result)
+
+        if not stamps:
+            from slam.errors import SlamError
+
+            raise SlamError("the sequence yielded no frames")
+        if graph.num_keyframes > 1 and config.backend.final_batch:
+            graph.optimize_batch()
+        kf_poses = graph.poses() if graph.num_keyframes else {}
+        T_final = np.stack([kf_poses[k] @ T if k >= 0 else T for k, T in anchors])
+        seconds = time.perf_counter() - t_start
+        writer.finish(np.asarray(stamps), T_final)
+    except BaseException:
+        writer.abort()
+        raise
+    peak = None
+    if config.track_memory:
+        peak = tracemalloc.get_traced_memory()[1] / 2**20
+        tracemalloc.stop()
+    return RunResult(timestamps=np.asarray(stamps), T_w_c=T_final, keyframe_poses=kf_poses,
+                     keyframes=graph.num_keyframes, loop_closures=graph.num_loop_closures,
+                     seconds=seconds, frame_seconds=np.asarray(frame_seconds),
+                     events=tuple(events), peak_memory_mb=peak)
+
+
+def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyframe],
+                 new: Keyframe, cfg: LoopConfig, frame: Frame, event) -> int:
+    """Verify loop candidates of keyframe ``new`` and add the accepted loop constraints.
+
+    Candidates: keyframes at least ``min_gap`` older whose current pose estimate is within
+    ``max_dist`` / ``max_angle_deg`` (pose proximity), with at least ``min_matches`` ORB
+    matches (appearance), then verified geometrically: PnP-RANSAC initialisation followed by
+    the dense weighted alignment, accepted on its inlier fraction and residual.
+    """
+    if not cfg.enabled:
+        return 0
+    cands = graph.loop_candidates(new.kf_id, max_dist_m=cfg.max_dist,
+                                  max_angle_deg=cfg.max_angle_deg, min_gap=cfg.min_gap)
+    T_w_new = graph.pose(new.kf_id)
+    cands = sorted(cands, key=lambda k: pose_distance(graph.pose(k), T_w_new)[0])
+    added = 0
+    fc = tracker.config
+    for k in cands[: cfg.max_candidates]:
+        old = keyframes[k]
+        if len(tracker.sparse.match(old.kp_desc, new.kp_desc)) < cfg.min_matches:
+            continue
+        T_init, _ = tracker.sparse.pnp(old, new.kp_uv, new.kp_desc, old.K,
+                                       fc.pnp_reprojection_px, fc.pnp_min_inliers)
+        if T_init is None:
+            continue
+        res = tracker.align(old, new.pred, new.normals, T_init)
+        if not (res.ok and res.inlier_fraction >= cfg.min_inlier_fraction
+                and res.rmse <= cfg.max_rmse):
+            continue
+        graph.add_constraint(Constraint(i=k, j=new.kf_id, T_i_j=res.T_i_j, info=res.info,
+                                        corr=res.corr, kind="loop",
+                                        inlier_fraction=res.inlier_fraction))
+        added += 1
+        event(frame, "loop", f"loop closure keyframe {new.kf_id} -> {k} "
+                             f"({res.n_inliers} inliers, rmse {res.rmse * 100:.1f} cm)")
+    return added
+
+
+def with_scheme(config: PipelineConfig, scheme: str) -> PipelineConfig:
+    """A copy of ``config`` tracking with the weighting scheme ``scheme``."""
+    return replace(config, frontend=replace(config.frontend, scheme=scheme))
