@@ -16,9 +16,9 @@ from slam.factors import (
     dense_pair_factor,
     gauss_newton_information,
     per_point_factors,
+    resolve_robust,
     robust_loss,
     robust_weight,
-    resolve_robust,
     subsample_correspondences,
 )
 from slam.geometry import se3_exp, se3_inv, transform
