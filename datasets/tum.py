@@ -13,6 +13,7 @@ poses are (N, 4, 4) float64 matrices.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -246,7 +247,7 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
                 f"fields in {_show(line)}",
             )
         row = [_parse_number(path, line_no, line, tok, "value") for tok in fields]
-        q_norm = float(np.linalg.norm(row[4:]))
+        q_norm = math.hypot(*row[4:])  # no overflow for components near 1e308
         if q_norm < _QUAT_MIN_NORM:
             raise ParseError(
                 path, line_no, f"quaternion norm {q_norm:.3g} < {_QUAT_MIN_NORM:g} in {_show(line)}"
@@ -255,7 +256,8 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         line_nos.append(line_no)
     data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     _check_increasing(path, data[:, 0].tolist(), line_nos)
-    q = data[:, 4:] / np.linalg.norm(data[:, 4:], axis=1, keepdims=True)
+    q = data[:, 4:] / np.abs(data[:, 4:]).max(axis=1, keepdims=True, initial=0.0)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
     return data[:, 0].copy(), _quat_to_matrix(data[:, 1:4], q)
 
 
@@ -475,6 +477,8 @@ def interpolate_poses(
 
 
 def _resolve_camera(path: Path, intrinsics) -> tuple[CameraIntrinsics, str]:
+    """Raw (distorted, full-size) camera and where it came from, in precedence order:
+    argument, override file, ``camera.yaml`` in the folder, folder name, TUM default."""
     if isinstance(intrinsics, CameraIntrinsics):
         return intrinsics, "argument"
     if intrinsics is not None:
@@ -565,6 +569,7 @@ class TumSequence:
         self._rgb_files = [rgb_names[k] for k in i.tolist()]
         self._depth_files = [depth_names[k] for k in j.tolist()]
         self._rgb_t.setflags(write=False)
+        self._depth_t.setflags(write=False)
 
         self._gt = None
         self._T_w_c = None
@@ -598,8 +603,8 @@ class TumSequence:
 
     @property
     def depth_timestamps(self) -> np.ndarray:
-        """(N,) float64 time stamps, seconds, of the associated depth images."""
-        return self._depth_t.copy()
+        """(N,) float64 time stamps, seconds, of the associated depth images (read-only)."""
+        return self._depth_t
 
     @property
     def K(self) -> np.ndarray:

@@ -106,7 +106,10 @@ def nll(y, gamma, v, alpha, beta, *, check: bool = True) -> np.ndarray:
 
 
 def student_t_params(gamma, v, alpha, beta) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(df, loc, scale) of the NIG's Student-t marginal: (2 alpha, gamma, sqrt(beta(1+v)/(v alpha)))."""
+    """(df, loc, scale) of the NIG's Student-t marginal, each (*,) float64.
+
+    df = 2 alpha, loc = gamma (m), scale = sqrt(beta (1 + v) / (v alpha)) (m).
+    """
     gamma, v, alpha, beta = _f64(gamma, v, alpha, beta)
     return 2.0 * alpha, gamma, np.sqrt(beta * (1.0 + v) / (v * alpha))
 
@@ -156,7 +159,7 @@ class NIGDecomposition:
 
 
 def decompose(v, alpha, beta, *, check: bool = True) -> NIGDecomposition:
-    """Aleatoric / epistemic / total variance of each coordinate's NIG (see ``NIGDecomposition``)."""
+    """Aleatoric / epistemic / total variance of each coordinate (see ``NIGDecomposition``)."""
     if check:
         validate(0.0, v, alpha, beta)
     v, alpha, beta = _f64(v, alpha, beta)

@@ -80,7 +80,7 @@ READOUTS: tuple[str, ...] = ("aleatoric", "epistemic", "total")
 
 
 def resolve_variant(variant: str | Variant) -> Variant:
-    """``Variant`` from its name; an unknown name raises ``UnknownNameError`` listing ``VARIANTS``."""
+    """``Variant`` from its name; an unknown name raises ``UnknownNameError`` (lists them)."""
     try:
         return Variant(variant)
     except ValueError:
@@ -102,8 +102,11 @@ def _log1p_sqnorm(w: Tensor) -> Tensor:
     return torch.where(s > 1.0, 2.0 * torch.log(s) + torch.log(s.pow(-2) + q), torch.log1p(q))
 
 
-def _safe_norm(w: Tensor) -> Tensor:
-    """Euclidean norm over the last axis, (*,); no overflow, zero (not NaN) gradient at w = 0."""
+def safe_norm(w: Tensor) -> Tensor:
+    """Euclidean norm over the last axis, (*,): no overflow, zero (not NaN) gradient at w = 0.
+
+    ``torch.linalg.vector_norm`` squares the entries; this rescales by the largest one first.
+    """
     s = w.detach().abs().amax(dim=-1)
     nonzero = s > 0
     s_safe = torch.where(nonzero, s, torch.ones_like(s))
@@ -297,7 +300,7 @@ def niw_evidence_regulariser(
     if variant is Variant.PAPER:
         err = r.square().sum(dim=-1)
     else:
-        err = _safe_norm(forward_substitution(L, r))
+        err = safe_norm(forward_substitution(L, r))
     return err * (kappa + nu)
 
 
@@ -508,10 +511,3 @@ def gaussian_nll(
     log_term = log_v.expand(x.shape).sum(dim=-1)
     return 0.5 * (D * _LOG_2PI + log_term + sq.sum(dim=-1))
 
-
-def safe_norm(w: Tensor) -> Tensor:
-    """Euclidean norm over the last axis, (*,): overflow-safe, zero subgradient at 0.
-
-    ``torch.linalg.vector_norm`` would square large entries; used by the DUSt3R loss.
-    """
-    return _safe_norm(w)

@@ -68,11 +68,15 @@ def test_reads_tum_groundtruth_like_numpy(data_root):
 
 def test_reader_normalises_quaternions_and_accepts_separators(tmp_path):
     path = tmp_path / "t.txt"
-    path.write_text("# c\n\n1.0,0\t0 0   0 0 0 2.0\n 2.0 1 1 1 0 0 0 -3\n")
+    path.write_text(
+        "# c\n\n1.0,0\t0 0   0 0 0 2.0\n 2.0 1 1 1 0 0 0 -3\n3 0 0 0 0 0 1e308 1e308\n"
+    )
     t, T = read_trajectory(path)
-    np.testing.assert_array_equal(t, [1.0, 2.0])
+    np.testing.assert_array_equal(t, [1.0, 2.0, 3.0])
     np.testing.assert_allclose(T[0], np.eye(4), atol=1e-15)
     np.testing.assert_allclose(T[1, :3, :3], np.eye(3), atol=1e-15)
+    # Components whose squares overflow still normalise: 90 degrees about z.
+    np.testing.assert_allclose(T[2, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-15)
 
 
 def test_empty_file_is_an_empty_trajectory(tmp_path):

@@ -1,0 +1,332 @@
+"""Keyframe pose graph on GTSAM: dense (or between-summary) edges, iSAM2 and a final LM.
+
+Variables are ``T_w_c`` (camera-to-world Pose3) of keyframes, keyed ``gtsam.symbol('x', id)``.
+The first keyframe carries a tight prior (gauge). Odometry and loop edges come from the
+frontend as ``slam.types.Constraint``:
+
+- ``factor="dense"``: one vectorised ``CustomFactor`` per edge holding at most
+  ``max_points_per_edge`` correspondences (deterministic subsample, information rescaled by
+  M / n so the cap changes cost, not confidence), per-point IRLS kernel ``point_robust``,
+  deflation ``info_scale``. Loop edges get an additional kernel ``loop_robust`` on the edge's
+  6-DoF Mahalanobis distance (see ``slam.factors.DensePairResidual``).
+- ``factor="between"``: ``BetweenFactorPose3`` with the frontend's 6x6 information times
+  ``info_scale`` (the Gaussian summary); loop edges use ``noiseModel.Robust``.
+  Constraints without correspondences always use this form.
+
+iSAM2 pitfall: a ``CustomFactor`` is only re-linearised when iSAM2 decides to relinearise
+its variables; with GTSAM's defaults (relinearizeSkip=10, threshold 0.1) a dense factor can
+stay at its first linearisation point for many updates. ``relinearize_skip=1`` and a small
+threshold make every ``update()`` check, and ``update()`` runs extra iterations.
+
+Memory is O(keyframes * max_points_per_edge * edges per keyframe): only the subsampled
+correspondences are held (inside the factors' closures).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from slam.errors import SlamError
+from slam.factors import (
+    between_summary_factor,
+    dense_pair_factor,
+    resolve_robust,
+    subsample_correspondences,
+)
+from slam.geometry import pose_distance
+from slam.types import Constraint
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["BackendConfig", "PoseGraph", "FACTOR_KINDS", "CONSTRAINT_KINDS"]
+
+FACTOR_KINDS = ("dense", "between")
+CONSTRAINT_KINDS = ("odometry", "loop")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Options of the pose-graph backend.
+
+    Attributes:
+        factor: "dense" (re-linearised point factor) or "between" (Gaussian summary).
+        loop_robust: kernel on loop edges, "cauchy" | "huber" | None.
+        loop_robust_k: loop kernel width, sigmas of the 6-DoF Mahalanobis distance.
+        point_robust: per-point IRLS kernel of dense edges, "huber" | "cauchy" | None.
+        point_robust_k: per-point kernel width, sigmas of the whitened 3D residual.
+        info_scale: information deflation (> 0) of every edge, e.g. 1 / effective-sample
+            factor: dense per-point terms are correlated, their plain sum is over-confident.
+        isam_relinearize_threshold: iSAM2 relinearises a variable whose delta exceeds this
+            (rad for rotation, m for translation components).
+        relinearize_skip: iSAM2 checks relinearisation every this many updates (1: always).
+        isam_extra_iterations: extra ``ISAM2.update()`` calls after each update with new data.
+        final_batch: ``finalize()`` runs a batch LM over the whole graph.
+        lm_max_iterations: LM iteration cap.
+        lm_relative_error_tol: LM stops when the relative error decrease falls below this.
+        prior_sigmas: (rad, m) standard deviations of the first keyframe's prior.
+        max_points_per_edge: correspondences kept per dense edge (memory and cost bound).
+    """
+
+    factor: str = "dense"
+    loop_robust: str | None = "cauchy"
+    loop_robust_k: float = 3.0
+    point_robust: str | None = "huber"
+    point_robust_k: float = 3.0
+    info_scale: float = 1.0
+    isam_relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    isam_extra_iterations: int = 2
+    final_batch: bool = True
+    lm_max_iterations: int = 100
+    lm_relative_error_tol: float = 1e-10
+    prior_sigmas: tuple[float, float] = (1e-6, 1e-6)
+    max_points_per_edge: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.factor not in FACTOR_KINDS:
+            raise SlamError(f"BackendConfig.factor: unknown {self.factor!r}; valid: {FACTOR_KINDS}")
+        resolve_robust(self.loop_robust)
+        resolve_robust(self.point_robust)
+        for name in ("loop_robust_k", "point_robust_k", "info_scale", "isam_relinearize_threshold"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise SlamError(f"BackendConfig.{name} must be finite and > 0, got {value}")
+        for name in ("relinearize_skip", "lm_max_iterations", "max_points_per_edge"):
+            if int(getattr(self, name)) < 1:
+                raise SlamError(f"BackendConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.isam_extra_iterations < 0:
+            raise SlamError(
+                "BackendConfig.isam_extra_iterations must be >= 0, "
+                f"got {self.isam_extra_iterations}"
+            )
+        if len(self.prior_sigmas) != 2 or min(self.prior_sigmas) <= 0:
+            raise SlamError(
+                f"BackendConfig.prior_sigmas must be (rad > 0, m > 0), got {self.prior_sigmas}"
+            )
+
+
+def _key(kf_id: int) -> int:
+    return gtsam.symbol("x", int(kf_id))
+
+
+class PoseGraph:
+    """Incremental keyframe pose graph (iSAM2) with an optional final batch LM.
+
+    Example::
+
+        graph = PoseGraph(BackendConfig())
+        graph.add_keyframe(0, np.eye(4))
+        graph.add_keyframe(1, T_w_c1_guess)
+        graph.add_constraint(constraint_0_1)
+        graph.update()
+        T_w_c1 = graph.pose(1)
+    """
+
+    def __init__(self, config: BackendConfig | None = None) -> None:
+        self.config = config if config is not None else BackendConfig()
+        self._isam = self._new_isam()
+        self._graph = gtsam.NonlinearFactorGraph()  # every factor, for batch LM / marginals
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values: dict[int, np.ndarray] = {}  # kf_id -> initial T_w_c
+        self._estimate = gtsam.Values()  # keyframes known to iSAM2
+        self._order: dict[int, int] = {}  # kf_id -> insertion index
+        self._num_loops = 0
+        self._stored_points = 0
+        self._marginals: gtsam.Marginals | None = None
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.config.isam_relinearize_threshold)
+        params.relinearizeSkip = int(self.config.relinearize_skip)
+        return gtsam.ISAM2(params)
+
+    # -- building ---------------------------------------------------------------------------
+    @property
+    def num_keyframes(self) -> int:
+        return len(self._order)
+
+    @property
+    def num_loop_closures(self) -> int:
+        return self._num_loops
+
+    @property
+    def num_factors(self) -> int:
+        """Factors in the graph, the prior included."""
+        return int(self._graph.size())
+
+    @property
+    def stored_points(self) -> int:
+        """Correspondences held by dense factors (the backend's memory driver)."""
+        return self._stored_points
+
+    def add_keyframe(self, kf_id: int, T_w_c_init: np.ndarray) -> None:
+        """Add keyframe ``kf_id`` with initial camera-to-world pose (4, 4); the first is fixed
+        by a prior with ``prior_sigmas``."""
+        kf_id = int(kf_id)
+        if kf_id in self._order:
+            raise SlamError(f"keyframe {kf_id} already in the pose graph")
+        T = np.asarray(T_w_c_init, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise SlamError(f"keyframe {kf_id}: T_w_c_init must be finite (4, 4), got {T.shape}")
+        self._order[kf_id] = len(self._order)
+        self._pending_values[kf_id] = T
+        if len(self._order) == 1:
+            rad, m = self.config.prior_sigmas
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rad] * 3 + [m] * 3))
+            self._add_factor(gtsam.PriorFactorPose3(_key(kf_id), gtsam.Pose3(T), noise))
+
+    def add_constraint(self, constraint: Constraint) -> None:
+        """Add an odometry or loop edge between two existing keyframes."""
+        c = constraint
+        i, j = int(c.i), int(c.j)
+        for kf in (i, j):
+            if kf not in self._order:
+                raise SlamError(
+                    f"constraint ({i}, {j}): keyframe {kf} is not in the pose graph "
+                    f"(add_keyframe first; known: {self.num_keyframes} keyframes)"
+                )
+        if i == j:
+            raise SlamError(f"constraint ({i}, {j}): an edge needs two different keyframes")
+        if c.kind not in CONSTRAINT_KINDS:
+            raise SlamError(
+                f"constraint ({i}, {j}): unknown kind {c.kind!r}; valid: {CONSTRAINT_KINDS}"
+            )
+        cfg = self.config
+        is_loop = c.kind == "loop"
+        edge_robust = cfg.loop_robust if is_loop else None
+        T_i_j = np.asarray(c.T_i_j, dtype=np.float64)
+        if cfg.factor == "dense" and c.corr is not None and len(c.corr) > 0:
+            corr, boost = subsample_correspondences(
+                c.corr, cfg.max_points_per_edge, seed=(abs(i), abs(j), len(c.corr))
+            )
+            factor = dense_pair_factor(
+                _key(i), _key(j), corr,
+                robust=cfg.point_robust, k=cfg.point_robust_k, scale=cfg.info_scale * boost,
+                edge_robust=edge_robust, edge_k=cfg.loop_robust_k, T_i_j_ref=T_i_j,
+            )  # fmt: skip
+            self._stored_points += len(corr)
+            logger.debug(
+                "dense %s edge (%d, %d): %d of %d points", c.kind, i, j, len(corr), len(c.corr)
+            )
+        else:
+            if cfg.factor == "dense":
+                logger.debug("edge (%d, %d) has no correspondences: between summary", i, j)
+            try:
+                factor = between_summary_factor(
+                    _key(i), _key(j), T_i_j, cfg.info_scale * np.asarray(c.info, dtype=np.float64),
+                    robust=edge_robust, k=cfg.loop_robust_k,
+                )  # fmt: skip
+            except SlamError as err:
+                raise SlamError(f"constraint ({i}, {j}): {err}") from None
+        self._add_factor(factor)
+        self._num_loops += int(is_loop)
+
+    def _add_factor(self, factor) -> None:
+        self._graph.add(factor)
+        self._pending_factors.add(factor)
+        self._marginals = None
+
+    # -- solving ----------------------------------------------------------------------------
+    def update(self, extra_iterations: int | None = None) -> None:
+        """Push new factors and keyframes into iSAM2 and run ``1 + extra_iterations`` steps.
+
+        Keyframes that no factor touches yet stay pending (iSAM2 cannot hold them).
+        """
+        extra = self.config.isam_extra_iterations if extra_iterations is None else extra_iterations
+        touched = set()
+        for idx in range(self._pending_factors.size()):
+            touched.update(self._pending_factors.at(idx).keys())
+        new_values = gtsam.Values()
+        for kf_id in [kf for kf in self._pending_values if _key(kf) in touched]:
+            new_values.insert(_key(kf_id), gtsam.Pose3(self._pending_values.pop(kf_id)))
+        self._isam.update(self._pending_factors, new_values)
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        for _ in range(extra):
+            self._isam.update()
+        self._estimate = self._isam.calculateEstimate()
+        self._marginals = None
+
+    def optimize_batch(self) -> None:
+        """Levenberg-Marquardt over all factors from the current estimate; the result becomes
+        the estimate and iSAM2 is rebuilt on it (so later updates start from it)."""
+        if self._pending_factors.size() > 0 or self._estimate.size() == 0:
+            self.update(extra_iterations=0)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.lm_max_iterations)
+        params.setRelativeErrorTol(self.config.lm_relative_error_tol)
+        params.setAbsoluteErrorTol(0.0)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params)
+        error0 = self._graph.error(self._estimate)
+        result = optimizer.optimize()
+        logger.info(
+            "batch LM: %d keyframes, %d factors, error %.6g -> %.6g in %d iterations",
+            self._estimate.size(), self._graph.size(), error0, self._graph.error(result),
+            optimizer.iterations(),
+        )  # fmt: skip
+        self._isam = self._new_isam()
+        self._isam.update(self._graph, result)
+        self._estimate = result
+        self._marginals = None
+
+    def finalize(self) -> dict[int, np.ndarray]:
+        """End of a run: ``optimize_batch()`` if ``final_batch`` else ``update()``; poses."""
+        if self.config.final_batch:
+            self.optimize_batch()
+        else:
+            self.update()
+        return self.poses()
+
+    # -- queries ----------------------------------------------------------------------------
+    def _check_known(self, kf_id: int) -> None:
+        if int(kf_id) not in self._order:
+            raise SlamError(f"keyframe {kf_id} is not in the pose graph")
+
+    def pose(self, kf_id: int) -> np.ndarray:
+        """(4, 4) float64 current ``T_w_c`` of a keyframe (its initial guess if not solved)."""
+        self._check_known(kf_id)
+        kf_id = int(kf_id)
+        if kf_id in self._pending_values:
+            return self._pending_values[kf_id].copy()
+        return self._estimate.atPose3(_key(kf_id)).matrix()
+
+    def poses(self) -> dict[int, np.ndarray]:
+        """kf_id -> (4, 4) float64 ``T_w_c``, in insertion order."""
+        return {kf_id: self.pose(kf_id) for kf_id in self._order}
+
+    def marginal_covariance(self, kf_id: int) -> np.ndarray:
+        """(6, 6) marginal covariance of ``T_w_c`` (right perturbation, [rad, m] order) at the
+        current estimate, from ``gtsam.Marginals`` over the whole graph."""
+        self._check_known(kf_id)
+        if self._pending_factors.size() > 0:
+            self.update(extra_iterations=0)
+        if int(kf_id) in self._pending_values:
+            raise SlamError(f"keyframe {kf_id} has no constraint yet: its covariance is unbounded")
+        if self._marginals is None:
+            self._marginals = gtsam.Marginals(self._graph, self._estimate)
+        return self._marginals.marginalCovariance(_key(kf_id))
+
+    def loop_candidates(
+        self, kf_id: int, max_dist_m: float, max_angle_deg: float, min_gap: int
+    ) -> list[int]:
+        """Keyframes near ``kf_id`` in the current estimate, nearest first.
+
+        A candidate is at most ``max_dist_m`` (m) and ``max_angle_deg`` (deg) from ``kf_id``
+        and at least ``min_gap`` keyframes apart in insertion order (so that odometry
+        neighbours are not proposed). Verification is the frontend's job.
+        """
+        self._check_known(kf_id)
+        T_q = self.pose(kf_id)
+        here = self._order[int(kf_id)]
+        max_angle = np.deg2rad(max_angle_deg)
+        found = []
+        for other, idx in self._order.items():
+            if abs(idx - here) < min_gap or other == int(kf_id):
+                continue
+            dist, angle = pose_distance(T_q, self.pose(other))
+            if dist <= max_dist_m and angle <= max_angle:
+                found.append((dist, angle, other))
+        return [other for _, _, other in sorted(found)]

@@ -1,0 +1,419 @@
+"""Trust3R heads: per-pixel evidential parameters and the gated residual mean (TRUST3R.md 2, 4, 6).
+
+Every head reads the concatenated backbone features ``[H, H']`` as one (B, C, h, w) map at
+token resolution and predicts per-pixel parameters at (H, W) = (upsample h, upsample w):
+a light stack of 3x3 convolutions at feature resolution, a 1x1 output projection
+initialised to zero (as in the authors' public code), then token-to-pixel upsampling
+(pixel shuffle, DPT-style, or bilinear). If the requested (H, W) is not a multiple of the
+token grid, a final bilinear resize fixes the size.
+
+Layouts: features and conv internals are channels-first (B, C, h, w); every per-pixel
+output is channels-last like ``Prediction`` (points (B, H, W, 3), L (B, H, W, 3, 3),
+scalars (B, H, W)). The backbone pointmap ``X0`` is (B, H, W, 3) metres in the reference
+camera frame of the pair.
+
+MC dropout (TRUST3R.md section 6): ``HeadConfig.dropout`` places ``nn.Dropout2d`` after
+every hidden block; ``set_mc_dropout(module, True)`` keeps those layers stochastic while
+the rest of the model stays in eval mode.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import Enum
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.torch_dist import (
+    NIG_RAW_CHANNELS,
+    NIW_RAW_CHANNELS,
+    NIGParams,
+    NIWParams,
+    nig_params_from_raw,
+    niw_params_from_raw,
+    var_from_raw,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class UpsampleMode(str, Enum):
+    """Token-to-pixel upsampling of a head's output projection."""
+
+    PIXEL_SHUFFLE = "pixel_shuffle"  # 1x1 conv to out * f^2 channels, then nn.PixelShuffle(f)
+    BILINEAR = "bilinear"  # 1x1 conv to out channels, then bilinear interpolation by f
+
+
+UPSAMPLE_MODES: tuple[str, ...] = tuple(m.value for m in UpsampleMode)
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    """Shape of one light head (each head built from it owns its weights).
+
+    Attributes:
+        in_channels: C of the concatenated encoder/decoder features [H, H'].
+        hidden: channels of the 3x3 conv stack at feature resolution.
+        num_layers: number of 3x3 conv + GELU (+ Dropout2d) blocks, >= 1.
+        upsample: output pixels per feature cell along each axis (the patch size).
+        upsample_mode: "pixel_shuffle" (DPT-style) or "bilinear".
+        dropout: ``nn.Dropout2d`` probability after every hidden block (MC dropout), [0, 1).
+    """
+
+    in_channels: int
+    hidden: int = 64
+    num_layers: int = 2
+    upsample: int = 16
+    upsample_mode: str = UpsampleMode.PIXEL_SHUFFLE.value
+    dropout: float = 0.0
+
+    def __post_init__(self):
+        for name in ("in_channels", "hidden", "num_layers", "upsample"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise UncertaintyError(f"HeadConfig.{name}: must be an int >= 1, got {value!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise UncertaintyError(f"HeadConfig.dropout: must be in [0, 1), got {self.dropout}")
+        if self.upsample_mode not in UPSAMPLE_MODES:
+            raise UnknownNameError("upsample mode", self.upsample_mode, UPSAMPLE_MODES)
+
+
+def _check_features(features: Tensor, config: HeadConfig) -> None:
+    if features.ndim != 4 or features.shape[1] != config.in_channels:
+        raise UncertaintyError(
+            f"head features: expected (B, {config.in_channels}, h, w), "
+            f"got {tuple(features.shape)}"
+        )
+
+
+def _check_points(X0: Tensor, features: Tensor) -> None:
+    if X0.ndim != 4 or X0.shape[-1] != 3 or X0.shape[0] != features.shape[0]:
+        raise UncertaintyError(
+            f"head X0: expected (B, H, W, 3) with B = {features.shape[0]}, got {tuple(X0.shape)}"
+        )
+
+
+class ConvHead(nn.Module):
+    """Conv stack at feature resolution, zero-initialised 1x1 projection, upsampling.
+
+    Maps (B, in_channels, h, w) to (B, out_channels, H, W), H = upsample h, W = upsample w
+    unless ``out_hw`` asks for another size. At initialisation the output is exactly 0.
+    """
+
+    def __init__(self, config: HeadConfig, out_channels: int):
+        super().__init__()
+        self.config = config
+        self.out_channels = out_channels
+        blocks: list[nn.Module] = []
+        channels = config.in_channels
+        for _ in range(config.num_layers):
+            blocks += [
+                nn.Conv2d(channels, config.hidden, 3, padding=1, padding_mode="replicate"),
+                nn.GELU(),
+                nn.Dropout2d(config.dropout),
+            ]
+            channels = config.hidden
+        self.trunk = nn.Sequential(*blocks)
+        f = config.upsample
+        shuffle = config.upsample_mode == UpsampleMode.PIXEL_SHUFFLE.value
+        self.output = nn.Conv2d(config.hidden, out_channels * (f * f if shuffle else 1), 1)
+        self.shuffle = nn.PixelShuffle(f) if shuffle else None
+        nn.init.zeros_(self.output.weight)
+        nn.init.zeros_(self.output.bias)
+
+    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None) -> Tensor:
+        """(B, C, h, w) -> (B, out_channels, H, W); ``out_hw`` defaults to (f h, f w)."""
+        _check_features(features, self.config)
+        y = self.output(self.trunk(features))
+        f = self.config.upsample
+        if self.shuffle is not None:
+            y = self.shuffle(y)
+        elif f > 1:
+            y = F.interpolate(y, scale_factor=f, mode="bilinear", align_corners=False)
+        if out_hw is not None and tuple(y.shape[-2:]) != tuple(out_hw):
+            y = F.interpolate(y, size=tuple(out_hw), mode="bilinear", align_corners=False)
+        return y
+
+
+class SeparableSmoothing(nn.Module):
+    """Depthwise 3x3 + pointwise 1x1 (+ optional extra 1x1) convolution, initialised to identity.
+
+    Removes patch-grid artefacts after token-to-pixel upsampling (TRUST3R.md section 4):
+    the depthwise kernel starts as a centred delta, the 1x1 convolutions as the identity
+    matrix, every bias at 0, so the first forward returns its input exactly. Replicate
+    padding keeps borders from being pulled towards 0 once the kernel learns to average.
+    Shape: (B, channels, H, W) -> same.
+    """
+
+    def __init__(self, channels: int, extra_pointwise: bool = False):
+        super().__init__()
+        self.depthwise = nn.Conv2d(
+            channels, channels, 3, padding=1, groups=channels, padding_mode="replicate"
+        )
+        self.pointwise = nn.Conv2d(channels, channels, 1)
+        self.extra = nn.Conv2d(channels, channels, 1) if extra_pointwise else None
+        self.reset_to_identity()
+
+    @torch.no_grad()
+    def reset_to_identity(self) -> None:
+        """Depthwise kernel = centre 1, pointwise = identity, biases 0."""
+        self.depthwise.weight.zero_()
+        self.depthwise.weight[:, 0, 1, 1] = 1.0
+        self.depthwise.bias.zero_()
+        for conv in (self.pointwise, self.extra):
+            if conv is not None:
+                c = conv.weight.shape[0]
+                conv.weight.copy_(torch.eye(c, dtype=conv.weight.dtype).view(c, c, 1, 1))
+                conv.bias.zero_()
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.pointwise(self.depthwise(x))
+        return self.extra(y) if self.extra is not None else y
+
+
+class NIWHead(nn.Module):
+    """Per-pixel NIW parameters (kappa, nu, L) from [H, H'] (TRUST3R.md section 2).
+
+    The 8 raw channels (order ``NIW_RAW_CHANNELS``) go through
+    ``torch_dist.niw_params_from_raw``; the zero-initialised projection starts every pixel
+    at raw = 0 (kappa = nu - 4 = L_ii = log 2, off-diagonal 0). No smoothing here: the
+    evidential parameters keep their own resolution (TRUST3R.md section 4).
+    """
+
+    def __init__(self, config: HeadConfig):
+        super().__init__()
+        self.config = config
+        self.head = ConvHead(config, len(NIW_RAW_CHANNELS))
+
+    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None) -> NIWParams:
+        """features (B, C, h, w) -> NIWParams: kappa (B, H, W), nu (B, H, W), L (B, H, W, 3, 3)."""
+        raw = self.head(features, out_hw).permute(0, 2, 3, 1)
+        return niw_params_from_raw(raw)
+
+
+class NIGHead(nn.Module):
+    """Per-coordinate NIG parameters (XYZ-NIG, TRUST3R.md section 5).
+
+    12 raw channels, (x, y, z) x ``NIG_RAW_CHANNELS``. The mean is a residual on the backbone
+    points, gamma = X0 + raw_gamma, so the zero-initialised projection starts at X0.
+    """
+
+    def __init__(self, config: HeadConfig):
+        super().__init__()
+        self.config = config
+        self.head = ConvHead(config, 3 * len(NIG_RAW_CHANNELS))
+
+    def forward(self, features: Tensor, X0: Tensor) -> NIGParams:
+        """features (B, C, h, w), X0 (B, H, W, 3) m -> NIGParams, each (B, H, W, 3)."""
+        _check_points(X0, features)
+        raw = self.head(features, tuple(X0.shape[1:3])).permute(0, 2, 3, 1)
+        p = nig_params_from_raw(raw.unflatten(-1, (3, len(NIG_RAW_CHANNELS))))
+        return NIGParams(gamma=X0 + p.gamma, v=p.v, alpha=p.alpha, beta=p.beta)
+
+
+@dataclass(frozen=True, eq=False)
+class GaussianOutput:
+    """Heteroscedastic Gaussian prediction N(mean, diag(var)).
+
+    Attributes:
+        mean: (B, H, W, 3) metres (the frozen backbone points for the baseline).
+        var: (B, H, W) isotropic or (B, H, W, 3) per-axis variance, m^2.
+    """
+
+    mean: Tensor
+    var: Tensor
+
+
+class HeteroHead(nn.Module):
+    """Variance head of the heteroscedastic baseline (TRUST3R.md section 6): frozen mean X0.
+
+    ``var = softplus(raw) + MIN_VAR`` (``torch_dist.var_from_raw``), one isotropic channel or
+    one per axis (``per_axis``).
+    """
+
+    def __init__(self, config: HeadConfig, per_axis: bool = False):
+        super().__init__()
+        self.config = config
+        self.per_axis = per_axis
+        self.head = ConvHead(config, 3 if per_axis else 1)
+
+    def forward(self, features: Tensor, X0: Tensor) -> GaussianOutput:
+        """features (B, C, h, w), X0 (B, H, W, 3) m -> GaussianOutput(mean=X0, var)."""
+        _check_points(X0, features)
+        raw = self.head(features, tuple(X0.shape[1:3])).permute(0, 2, 3, 1)
+        var = var_from_raw(raw if self.per_axis else raw[..., 0])
+        return GaussianOutput(mean=X0, var=var)
+
+
+@dataclass(frozen=True)
+class GatedResidualConfig:
+    """Gated residual mean refinement (TRUST3R.md section 4).
+
+    Attributes:
+        head: the light head predicting [Delta (3), g (1)].
+        smoothing: depthwise-separable identity-initialised smoothing of Delta and g.
+        extra_pointwise: add the optional extra 1x1 to the smoothing.
+    """
+
+    head: HeadConfig
+    smoothing: bool = True
+    extra_pointwise: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class MeanRefinement:
+    """Output of ``GatedResidualHead``.
+
+    Attributes:
+        m: (B, H, W, 3) refined mean X0 + gate Delta, metres.
+        gate: (B, H, W) sigmoid(g) in (0, 1).
+        delta: (B, H, W, 3) residual Delta, metres.
+    """
+
+    m: Tensor
+    gate: Tensor
+    delta: Tensor
+
+
+class GatedResidualHead(nn.Module):
+    """m = X0 + sigmoid(g) Delta, gate broadcast over xyz (TRUST3R.md section 4).
+
+    Delta and g come from one light head with a zero-initialised projection (Delta = 0 and
+    g = 0, the public code's zero-initialised gate), so the first forward returns X0
+    exactly; the smoothing after upsampling is identity-initialised and touches only Delta
+    and g.
+    """
+
+    def __init__(self, config: GatedResidualConfig):
+        super().__init__()
+        self.config = config
+        self.head = ConvHead(config.head, 4)
+        self.smooth_delta = (
+            SeparableSmoothing(3, config.extra_pointwise) if config.smoothing else None
+        )
+        self.smooth_gate = (
+            SeparableSmoothing(1, config.extra_pointwise) if config.smoothing else None
+        )
+
+    def forward(self, features: Tensor, X0: Tensor) -> MeanRefinement:
+        """features (B, C, h, w), X0 (B, H, W, 3) metres -> MeanRefinement at (H, W)."""
+        _check_points(X0, features)
+        y = self.head(features, tuple(X0.shape[1:3]))
+        delta, g = y[:, :3], y[:, 3:]
+        if self.smooth_delta is not None:
+            delta, g = self.smooth_delta(delta), self.smooth_gate(g)
+        gate = torch.sigmoid(g[:, 0])
+        delta = delta.permute(0, 2, 3, 1)
+        return MeanRefinement(m=X0 + gate.unsqueeze(-1) * delta, gate=gate, delta=delta)
+
+
+def gate_tv(gate: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Anisotropic total variation of a gate map, a weak smoothness prior (TRUST3R.md sec. 4).
+
+        TV = mean over neighbour pairs (p, q) of |gate_p - gate_q|
+
+    over horizontal and vertical pairs together.
+
+    Args:
+        gate: (B, H, W) gate values (sigmoid(g)).
+        valid: optional (B, H, W) bool; only pairs with both pixels valid count.
+
+    Returns:
+        Scalar tensor; 0 (with a graph) when no pair counts.
+    """
+    if gate.ndim != 3 or (valid is not None and valid.shape != gate.shape):
+        raise UncertaintyError(
+            f"gate_tv: gate must be (B, H, W) and valid the same shape, got "
+            f"{tuple(gate.shape)} and {None if valid is None else tuple(valid.shape)}"
+        )
+    dy = (gate[:, 1:, :] - gate[:, :-1, :]).abs()
+    dx = (gate[:, :, 1:] - gate[:, :, :-1]).abs()
+    if valid is None:
+        total = dy.sum() + dx.sum()
+        count = dy.numel() + dx.numel()
+        return total / max(count, 1)
+    vy = valid[:, 1:, :] & valid[:, :-1, :]
+    vx = valid[:, :, 1:] & valid[:, :, :-1]
+    total = torch.where(vy, dy, 0.0).sum() + torch.where(vx, dx, 0.0).sum()
+    count = vy.sum() + vx.sum()
+    return total / count.clamp_min(1)
+
+
+@dataclass(frozen=True)
+class Trust3RConfig:
+    """The Trust3R head pair: gated residual mean + NIW head, each with its own weights.
+
+    Attributes:
+        head: shape of both light heads.
+        gated_residual: False is the ablation m = X0 (no mean head, gate None).
+        smoothing: identity-initialised separable smoothing on the mean path.
+        extra_pointwise: the optional extra 1x1 of that smoothing.
+    """
+
+    head: HeadConfig
+    gated_residual: bool = True
+    smoothing: bool = True
+    extra_pointwise: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class Trust3ROutput:
+    """Per-pixel NIW theta = {m, kappa, Psi = L L^T, nu} (TRUST3R.md section 2).
+
+    Attributes:
+        m: (B, H, W, 3) mean, metres, reference camera frame of the pair.
+        kappa: (B, H, W) > 0.  nu: (B, H, W) > 4.
+        L: (B, H, W, 3, 3) lower-triangular factor of Psi, metres.
+        gate: (B, H, W) sigmoid gate of the residual, or None in the m = X0 ablation.
+    """
+
+    m: Tensor
+    kappa: Tensor
+    nu: Tensor
+    L: Tensor
+    gate: Tensor | None = None
+
+
+class Trust3RHead(nn.Module):
+    """GatedResidualHead + NIWHead on the same features (TRUST3R.md sections 2 and 4)."""
+
+    def __init__(self, config: Trust3RConfig):
+        super().__init__()
+        self.config = config
+        self.niw = NIWHead(config.head)
+        self.mean = (
+            GatedResidualHead(
+                GatedResidualConfig(config.head, config.smoothing, config.extra_pointwise)
+            )
+            if config.gated_residual
+            else None
+        )
+
+    def forward(self, features: Tensor, X0: Tensor) -> Trust3ROutput:
+        """features (B, C, h, w), X0 (B, H, W, 3) metres -> Trust3ROutput at (H, W)."""
+        _check_points(X0, features)
+        params = self.niw(features, tuple(X0.shape[1:3]))
+        if self.mean is None:
+            return Trust3ROutput(m=X0, kappa=params.kappa, nu=params.nu, L=params.L)
+        refined = self.mean(features, X0)
+        return Trust3ROutput(
+            m=refined.m, kappa=params.kappa, nu=params.nu, L=params.L, gate=refined.gate
+        )
+
+
+def set_mc_dropout(module: nn.Module, enabled: bool) -> int:
+    """Put every dropout layer of ``module`` in train (``enabled``) or eval mode, in place.
+
+    For MC dropout (T stochastic passes, TRUST3R.md section 6) call ``module.eval()`` first,
+    then ``set_mc_dropout(module, True)``. Returns the number of dropout layers switched.
+    """
+    layers = [m for m in module.modules() if isinstance(m, nn.modules.dropout._DropoutNd)]
+    for layer in layers:
+        layer.train(enabled)
+    if enabled and layers and all(layer.p == 0 for layer in layers):
+        logger.warning("set_mc_dropout: all %d dropout layers have p = 0", len(layers))
+    return len(layers)
