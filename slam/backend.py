@@ -25,6 +25,7 @@ correspondences are held (inside the factors' closures).
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import gtsam
@@ -107,6 +108,16 @@ class BackendConfig:
             raise SlamError(
                 f"BackendConfig.prior_sigmas must be (rad > 0, m > 0), got {self.prior_sigmas}"
             )
+
+
+@contextmanager
+def _gtsam_errors(what: str):
+    """Re-raise GTSAM's C++ exceptions (RuntimeError, e.g. an indeterminant linear system
+    when an edge constrains fewer than 6 DoF) as SlamError, keeping the message."""
+    try:
+        yield
+    except RuntimeError as err:
+        raise SlamError(f"{what} failed (under-constrained or degenerate graph?): {err}") from err
 
 
 def _key(kf_id: int) -> int:
@@ -243,11 +254,12 @@ class PoseGraph:
         new_values = gtsam.Values()
         for kf_id in [kf for kf in self._pending_values if _key(kf) in touched]:
             new_values.insert(_key(kf_id), gtsam.Pose3(self._pending_values.pop(kf_id)))
-        self._isam.update(self._pending_factors, new_values)
-        self._pending_factors = gtsam.NonlinearFactorGraph()
-        for _ in range(extra):
-            self._isam.update()
-        self._estimate = self._isam.calculateEstimate()
+        with _gtsam_errors("iSAM2 update"):
+            self._isam.update(self._pending_factors, new_values)
+            self._pending_factors = gtsam.NonlinearFactorGraph()
+            for _ in range(extra):
+                self._isam.update()
+            self._estimate = self._isam.calculateEstimate()
         self._marginals = None
 
     def optimize_batch(self) -> None:
@@ -261,14 +273,16 @@ class PoseGraph:
         params.setAbsoluteErrorTol(0.0)
         optimizer = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params)
         error0 = self._graph.error(self._estimate)
-        result = optimizer.optimize()
+        with _gtsam_errors("batch LM"):
+            result = optimizer.optimize()
         logger.info(
             "batch LM: %d keyframes, %d factors, error %.6g -> %.6g in %d iterations",
             self._estimate.size(), self._graph.size(), error0, self._graph.error(result),
             optimizer.iterations(),
         )  # fmt: skip
         self._isam = self._new_isam()
-        self._isam.update(self._graph, result)
+        with _gtsam_errors("iSAM2 rebuild after batch LM"):
+            self._isam.update(self._graph, result)
         self._estimate = result
         self._marginals = None
 
@@ -306,7 +320,8 @@ class PoseGraph:
         if int(kf_id) in self._pending_values:
             raise SlamError(f"keyframe {kf_id} has no constraint yet: its covariance is unbounded")
         if self._marginals is None:
-            self._marginals = gtsam.Marginals(self._graph, self._estimate)
+            with _gtsam_errors("marginal covariance"):
+                self._marginals = gtsam.Marginals(self._graph, self._estimate)
         return self._marginals.marginalCovariance(_key(kf_id))
 
     def loop_candidates(

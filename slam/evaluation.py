@@ -408,7 +408,7 @@ def _rpe_tum_seconds(
             f"RPE needs at least 2 poses in each trajectory: estimate {n}, ground truth {gt_t.size}"
         )
     j_all = _nearest_index(est_t, est_t + delta)
-    i = np.arange(n)
+    i = np.flatnonzero(j_all != n - 1)
     j = j_all[i]
     g_i = _nearest_index(gt_t, est_t[i])
     g_j = _nearest_index(gt_t, est_t[j])

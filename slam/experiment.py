@@ -90,7 +90,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     Returns:
         scheme -> metrics dict (the content of results.json's "schemes").
     """
-    from slam import evaluation, plotting
+    from slam import evaluation
     from slam.results_io import write_json_atomic, write_text_atomic
 
     config = config or PipelineConfig()
@@ -132,6 +132,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         results, columns=[c for c in TABLE_COLUMNS if any(c in r for r in results.values())])
     write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{table}\n")
     if gt is not None and runs:
+        from slam import plotting
+
         _plots(out_dir, gt, runs, results, plotting)
     return results
 

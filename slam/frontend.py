@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from slam.geometry import se3_exp, se3_inv, skew
+from slam.geometry import orthonormalize, se3_exp, se3_inv, skew
 from slam.types import Correspondences
 from uncertainty import weights as uweights
 from uncertainty.errors import UnknownNameError
@@ -279,7 +279,7 @@ class Tracker:
                     xi = -np.linalg.solve(H + 1e-9 * np.eye(6), b)
                 except np.linalg.LinAlgError:
                     break
-                T = T @ se3_exp(xi)
+                T = orthonormalize(T @ se3_exp(xi))
                 if np.linalg.norm(xi) < c.convergence_eps:
                     break
         last = self._linearise(kf, pred_j, normals_j, T, c.levels[-1], keep_corr=True)

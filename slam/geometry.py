@@ -125,3 +125,17 @@ def unproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     u = np.arange(W, dtype=np.float32)[None, :]
     v = np.arange(H, dtype=np.float32)[:, None]
     return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1).astype(np.float32)
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Project the rotation block of a (4, 4) pose onto SO(3) (SVD), removing the drift that
+    products of many rigid transforms accumulate in floating point."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    T[:3, :3] = R
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    return T

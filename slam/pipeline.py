@@ -21,7 +21,7 @@ import numpy as np
 from datasets.frame import Frame
 from slam.backend import BackendConfig, PoseGraph
 from slam.frontend import FrontendConfig, Keyframe, Tracker, TrackResult
-from slam.geometry import pose_distance, se3_inv
+from slam.geometry import orthonormalize, pose_distance, se3_inv
 from slam.types import Constraint
 
 log = logging.getLogger(__name__)
@@ -181,7 +181,7 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
             else:
                 T_w_kf = graph.pose(kf.kf_id)
                 if T_w_prev is not None and T_w_prevprev is not None:
-                    T_w_pred = T_w_prev @ (se3_inv(T_w_prevprev) @ T_w_prev)
+                    T_w_pred = orthonormalize(T_w_prev @ (se3_inv(T_w_prevprev) @ T_w_prev))
                 else:
                     T_w_pred = T_w_prev if T_w_prev is not None else T_w_kf
                 T_kf_pred = se3_inv(T_w_kf) @ T_w_pred
@@ -199,7 +199,7 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                               f"{', sparse init' if result.used_sparse else ''})")
                         lost = False
                     T_kf_c = result.T_i_j
-                    T_w_c = T_w_kf @ T_kf_c
+                    T_w_c = orthonormalize(T_w_kf @ T_kf_c)
                     if tracker.needs_keyframe(result):
                         new = add_keyframe(frame, pred, T_w_c)
                         graph.add_constraint(Constraint(
@@ -253,7 +253,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         if graph.num_keyframes > 1 and config.backend.final_batch:
             graph.optimize_batch()
         kf_poses = graph.poses() if graph.num_keyframes else {}
-        T_final = np.stack([kf_poses[k] @ T if k >= 0 else T for k, T in anchors])
+        T_final = np.stack([orthonormalize(kf_poses[k] @ T) if k >= 0 else T
+                            for k, T in anchors])
         seconds = time.perf_counter() - t_start
         writer.finish(np.asarray(stamps), T_final)
     except BaseException:

@@ -66,33 +66,61 @@ def softplus(x: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- packing
 
 
+# Flat (row-major 3x3) index of each packed entry, and packed index of each flat entry.
+_FLAT_OF_PACKED = np.array([0, 4, 8, 1, 2, 5])
+_PACKED_OF_FLAT = np.array([0, 3, 4, 3, 1, 5, 4, 5, 2])
+
+
 def pack_sym3(S: np.ndarray) -> np.ndarray:
-    """(*, 3, 3) symmetric -> (*, 6) packed in ``SYM3_ORDER`` (upper triangle is read)."""
+    """(*, 3, 3) symmetric -> (*, 6) float64 packed in ``SYM3_ORDER`` (upper triangle read)."""
     S = np.asarray(S, dtype=np.float64)
-    return np.stack([S[..., i, j] for i, j in SYM3_ORDER], axis=-1)
+    return np.take(S.reshape(S.shape[:-2] + (9,)), _FLAT_OF_PACKED, axis=-1)
 
 
 def unpack_sym3(s: np.ndarray) -> np.ndarray:
-    """(*, 6) packed in ``SYM3_ORDER`` -> (*, 3, 3) symmetric float64."""
+    """(*, 6) packed in ``SYM3_ORDER`` -> (*, 3, 3) symmetric float64, C-contiguous."""
     s = np.asarray(s, dtype=np.float64)
-    out = np.empty(s.shape[:-1] + (3, 3))
-    for k, (i, j) in enumerate(SYM3_ORDER):
-        out[..., i, j] = s[..., k]
-        out[..., j, i] = s[..., k]
+    batch = s.shape[:-1]
+    if s.flags.c_contiguous:
+        return np.take(s, _PACKED_OF_FLAT, axis=-1).reshape(batch + (3, 3))
+    # Component-first memory (see ``matrix_rows``): gather whole rows, transpose once.
+    full = np.moveaxis(s, -1, 0)[_PACKED_OF_FLAT]
+    return np.ascontiguousarray(np.moveaxis(full, 0, -1)).reshape(batch + (3, 3))
+
+
+def matrix_rows(M: np.ndarray) -> np.ndarray:
+    """(*, 3, 3) -> (9, *) float64 C-contiguous, row k = flat entry k of every matrix.
+
+    The component-first ("structure of arrays") layout makes every per-entry expression
+    a contiguous array operation, several times faster than strided ``M[..., i, j]``.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    return np.ascontiguousarray(np.moveaxis(M.reshape(M.shape[:-2] + (9,)), -1, 0))
+
+
+def psi_rows(l9: np.ndarray) -> np.ndarray:
+    """Psi = L L^T from ``matrix_rows(L)`` (9, *) -> packed rows (6, *) in ``SYM3_ORDER``.
+
+    Explicit element products over the 6 non-zeros of the lower-triangular L.
+    """
+    a, b, c, d, e, f = l9[0], l9[3], l9[4], l9[6], l9[7], l9[8]
+    out = np.empty((6,) + l9.shape[1:])
+    np.multiply(a, a, out=out[0])
+    out[1] = b * b + c * c
+    out[2] = d * d + e * e + f * f
+    np.multiply(a, b, out=out[3])
+    np.multiply(a, d, out=out[4])
+    out[5] = b * d + c * e
     return out
 
 
 def psi_packed(L: np.ndarray) -> np.ndarray:
-    """Psi = L L^T from a lower-triangular (*, 3, 3) L, packed (*, 6) in ``SYM3_ORDER``.
+    """Psi = L L^T from a lower-triangular (*, 3, 3) L (m), packed (*, 6) in ``SYM3_ORDER``, m^2.
 
-    Explicit element products (3x3 lower triangle has 6 non-zeros), no batched matmul.
+    The result is a view of component-first memory (``psi_rows``); it behaves as any
+    (*, 6) array.
     """
-    L = np.asarray(L, dtype=np.float64)
-    a, b, c = L[..., 0, 0], L[..., 1, 0], L[..., 1, 1]
-    d, e, f = L[..., 2, 0], L[..., 2, 1], L[..., 2, 2]
-    return np.stack(
-        [a * a, b * b + c * c, d * d + e * e + f * f, a * b, a * d, b * d + c * e], axis=-1
-    )
+    return np.moveaxis(psi_rows(matrix_rows(L)), 0, -1)
 
 
 def scale_matrix(L: np.ndarray) -> np.ndarray:
@@ -179,20 +207,26 @@ def validate(kappa: np.ndarray, nu: np.ndarray, L: np.ndarray) -> None:
         _first_bad(name, "must be finite", ~np.isfinite(arr), arr)
     _first_bad("kappa", "must be > 0", ~(kappa > 0), kappa)
     _first_bad("nu", f"must be > d + 1 = {D + 1}", ~(nu > D + 1), nu)
-    upper = np.stack([L[..., 0, 1], L[..., 0, 2], L[..., 1, 2]], axis=-1)
+    l9 = np.moveaxis(matrix_rows(L), 0, -1)
+    upper, diag = l9[..., [1, 2, 5]], l9[..., [0, 4, 8]]
     _first_bad("L", "must be lower triangular (entries 01, 02, 12 zero)", upper != 0, upper)
-    diag = np.stack([L[..., 0, 0], L[..., 1, 1], L[..., 2, 2]], axis=-1)
     _first_bad("L", "diagonal must be > 0", ~(diag > 0), diag)
 
 
 def valid_mask(kappa: np.ndarray, nu: np.ndarray, L: np.ndarray) -> np.ndarray:
     """(*,) bool: True where ``validate``'s per-entry rules hold (shapes must already agree)."""
-    kappa, nu, L = (np.asarray(a, dtype=np.float64) for a in (kappa, nu, L))
-    diag = np.stack([L[..., 0, 0], L[..., 1, 1], L[..., 2, 2]], axis=-1)
-    upper = np.stack([L[..., 0, 1], L[..., 0, 2], L[..., 1, 2]], axis=-1)
-    ok = np.isfinite(kappa) & np.isfinite(nu) & np.all(np.isfinite(L), axis=(-2, -1))
-    ok &= (kappa > 0) & (nu > D + 1)
-    ok &= np.all(diag > 0, axis=-1) & np.all(upper == 0, axis=-1)
+    kappa, nu = np.asarray(kappa, dtype=np.float64), np.asarray(nu, dtype=np.float64)
+    return _valid_rows(kappa, nu, matrix_rows(L))
+
+
+def _valid_rows(kappa: np.ndarray, nu: np.ndarray, l9: np.ndarray) -> np.ndarray:
+    """``valid_mask`` from float64 kappa, nu and ``matrix_rows(L)``."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        # A sum is finite iff every term is (barring overflow of huge values: rejected too).
+        total = kappa + nu + l9[0] + l9[3] + l9[4] + l9[6] + l9[7] + l9[8]
+        ok = np.isfinite(total) & (kappa > 0) & (nu > D + 1)
+        ok &= (l9[0] > 0) & (l9[4] > 0) & (l9[8] > 0)
+        ok &= (l9[1] == 0) & (l9[2] == 0) & (l9[5] == 0)
     return ok
 
 
@@ -408,13 +442,20 @@ def decompose(
     """
     _check_variant(variant)
     kappa, nu, L = _as_params(kappa, nu, L, check)
+    return _decompose_rows(kappa, nu, matrix_rows(L), variant)
+
+
+def _decompose_rows(
+    kappa: np.ndarray, nu: np.ndarray, l9: np.ndarray, variant: str
+) -> NIWDecomposition:
+    """``decompose`` from float64 kappa, nu and ``matrix_rows(L)``; no checks (weights uses it)."""
     # Cov[x] = nu_t / (nu_t - 2) (kappa + 1) / (kappa nu_t) Psi = (1 + 1/kappa) Psi / (nu - 4).
     c_pred = (1.0 + 1.0 / kappa) / (nu - (D + 1))
     c_alea = 1.0 / (nu - (D + 1)) if variant == "paper" else 1.0 / (nu - 2.0)
     c_epi = c_alea / kappa
     coef = {"aleatoric": c_alea, "epistemic": c_epi, "total": c_alea + c_epi,
             "predictive": c_pred}
-    return NIWDecomposition(psi=psi_packed(L), coef=coef, variant=variant)
+    return NIWDecomposition(psi=np.moveaxis(psi_rows(l9), 0, -1), coef=coef, variant=variant)
 
 
 # --------------------------------------------------------------------------- regulariser

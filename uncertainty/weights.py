@@ -36,9 +36,12 @@ Schemes (``SCHEMES``, keyed by name; each object's docstring documents it):
 ``uniform``, ``conf``, ``sensor``, ``niw_alea``, ``niw_epi``, ``niw_total``, ``niw_full``,
 ``student_t``, ``hetero``.
 
-Symmetric matrices are handled internally *packed* as their 6 unique entries in
-``uncertainty.niw.SYM3_ORDER`` = (00, 11, 22, 01, 02, 12), so that every per-point operation
-is an element-wise array expression (no batched 3x3 matmul, no ``np.linalg.inv`` loop).
+Implementation: symmetric matrices are handled internally *packed* as their 6 unique
+entries in ``uncertainty.niw.SYM3_ORDER`` = (00, 11, 22, 01, 02, 12) and stored
+component-first, as "rows" (6, N) (``uncertainty.niw.matrix_rows``), so every per-point
+operation is a contiguous element-wise array expression: closed-form products, a cofactor
+inverse, and R S R^T as one (6, 6) @ (6, N) product. No batched 3x3 matmul, no
+``np.linalg.inv``.
 
 Example::
 
@@ -81,22 +84,34 @@ FIELD_SHAPES: dict[str, tuple[int, ...]] = {
 NORMALISE_MODES: tuple[str, ...] = ("mean", "max", "median")
 #: Default relative determinant guard of ``inv_sym3``: det > rel_tol (trace / 3)^3.
 INV_REL_TOL = 1e-12
+#: Pairs per chunk inside ``compute``.
+_CHUNK = 1 << 14
 
-_EYE6 = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
-#: A harmless stand-in value per field, written where a point is invalid so that the
-#: vectorised math raises no warnings; those rows are zeroed at the end.
-_SAFE = {
+#: A harmless stand-in per field (in the internal row layout), written where a pair is
+#: invalid so that the vectorised math raises no warnings; those pairs are zeroed at the end.
+_SAFE_ROWS = {
     "points": np.array([0.0, 0.0, 1.0]),
     "conf": 1.0,
     "kappa": 1.0,
     "nu": 5.0,
-    "L": np.eye(3),
-    "cov": np.eye(3),
+    "L": np.eye(3).ravel(),
+    "cov": np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]),
     "var": 1.0,
 }
 
 
-# --------------------------------------------------------------------------- packed 3x3 algebra
+# --------------------------------------------------------------------------- packed rows algebra
+# A "rows" array s has shape (6, N): s[k] is packed entry k (SYM3_ORDER) of all N matrices.
+
+
+def _sym_rows(S: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) -> (6, N) packed rows (upper triangle)."""
+    return niw.matrix_rows(S)[niw._FLAT_OF_PACKED]
+
+
+def _rows_to_sym(s: np.ndarray) -> np.ndarray:
+    """(6, N) packed rows -> (N, 3, 3) C-contiguous symmetric matrices."""
+    return np.ascontiguousarray(s[niw._PACKED_OF_FLAT].T).reshape(-1, 3, 3)
 
 
 def _rotation_matrix_packed(R: np.ndarray) -> np.ndarray:
@@ -108,50 +123,58 @@ def _rotation_matrix_packed(R: np.ndarray) -> np.ndarray:
     return M
 
 
-def _rotate_packed(R: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """pack(R S R^T) for packed (N, 6) s: one (N, 6) x (6, 6) product."""
-    return s @ _rotation_matrix_packed(R).T
+def _rotate_rows(R: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Rows of R S R^T: one (6, 6) @ (6, N) product."""
+    return _rotation_matrix_packed(R) @ s
 
 
-def _inv_packed(s: np.ndarray, rel_tol: float = INV_REL_TOL) -> tuple[np.ndarray, np.ndarray]:
-    """Adjugate inverse of packed SPD matrices; (inverse (N, 6), ok (N,) bool), zeros where not ok.
+def _inv_rows(s: np.ndarray, rel_tol: float = INV_REL_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """Cofactor inverse of packed SPD rows; (inverse (6, N), ok (N,)), zeros where not ok.
 
     ok requires finiteness and positive definiteness by Sylvester's criterion, with the
     determinant guard det > rel_tol (trace / 3)^3 against near-singular matrices.
     """
-    a, b, c, d, e, f = (s[..., k] for k in range(6))
-    cof = np.stack(
-        [b * c - f * f, a * c - e * e, a * b - d * d, e * f - d * c, d * f - b * e, d * e - a * f],
-        axis=-1,
-    )
-    det = a * cof[..., 0] + d * cof[..., 3] + e * cof[..., 4]
-    scale = (a + b + c) / 3.0
+    a, b, c, d, e, f = s
+    cof = np.empty_like(s)
+    cof[0] = b * c - f * f
+    cof[1] = a * c - e * e
+    cof[2] = a * b - d * d
+    cof[3] = e * f - d * c
+    cof[4] = d * f - b * e
+    cof[5] = d * e - a * f
+    det = a * cof[0] + d * cof[3] + e * cof[4]
     with np.errstate(invalid="ignore", over="ignore"):
-        ok = np.all(np.isfinite(s), axis=-1) & (a > 0) & (cof[..., 2] > 0)
-        ok &= det > rel_tol * scale**3
-    safe_det = np.where(ok, det, 1.0)
-    inv = np.where(ok[..., None], cof / safe_det[..., None], 0.0)
-    return inv, ok
+        scale = (a + b + c) * (1.0 / 3.0)
+        ok = np.isfinite(det) & (a > 0) & (cof[2] > 0) & (det > rel_tol * scale**3)
+    inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
+    cof *= inv_det
+    return cof, ok
 
 
-def _quad_packed(s: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """r^T S r for packed (N, 6) S and (N, 3) r."""
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+def _quad_rows(s: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """r^T S r for packed rows s (6, N) and residual rows r (3, N)."""
+    x, y, z = r
     return (
-        s[..., 0] * x * x
-        + s[..., 1] * y * y
-        + s[..., 2] * z * z
-        + 2.0 * (s[..., 3] * x * y + s[..., 4] * x * z + s[..., 5] * y * z)
+        s[0] * x * x
+        + s[1] * y * y
+        + s[2] * z * z
+        + 2.0 * (s[3] * x * y + s[4] * x * z + s[5] * y * z)
     )
 
 
-def _pd_packed(s: np.ndarray) -> np.ndarray:
-    """(N,) bool: finite and positive definite (Sylvester's criterion)."""
-    a, b, c, d, e, f = (s[..., k] for k in range(6))
+def _pd_rows(s: np.ndarray) -> np.ndarray:
+    """(N,) bool: finite and positive definite (Sylvester's criterion) for packed rows."""
+    a, b, c, d, e, f = s
     with np.errstate(invalid="ignore", over="ignore"):
-        m2 = a * b - d * d
         det = a * (b * c - f * f) - d * (d * c - e * f) + e * (d * f - b * e)
-        return np.all(np.isfinite(s), axis=-1) & (a > 0) & (m2 > 0) & (det > 0)
+        return np.isfinite(det) & (a > 0) & (a * b - d * d > 0) & (det > 0)
+
+
+def _iso_rows(w: np.ndarray) -> np.ndarray:
+    """Rows of w I."""
+    out = np.zeros((6,) + w.shape)
+    out[0] = out[1] = out[2] = w
+    return out
 
 
 def _check_sym(name: str, S: np.ndarray) -> np.ndarray:
@@ -166,10 +189,11 @@ def _check_rotation(R_i_j: np.ndarray) -> np.ndarray:
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise UncertaintyError(f"R_i_j: expected a finite (3, 3) rotation, got shape {R.shape}")
     err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if err > 1e-6 or np.linalg.det(R) < 0:
+    det = float(np.linalg.det(R))
+    if err > 1e-6 or det < 0:
         raise UncertaintyError(
             f"R_i_j: must be a rotation (R^T R = I, det = +1); max |R^T R - I| = {err:.3g}, "
-            f"det = {np.linalg.det(R):.6g}"
+            f"det = {det:.6g}"
         )
     return R
 
@@ -184,62 +208,64 @@ def fuse_pair_covariance(R_i_j: np.ndarray, cov_p: np.ndarray, cov_q: np.ndarray
     R = _check_rotation(R_i_j)
     cov_p = _check_sym("cov_p", cov_p)
     cov_q = _check_sym("cov_q", cov_q)
-    s = _rotate_packed(R, niw.pack_sym3(cov_p)) + niw.pack_sym3(cov_q)
-    return niw.unpack_sym3(s)
+    if cov_p.shape != cov_q.shape:
+        raise UncertaintyError(f"cov_p {cov_p.shape} and cov_q {cov_q.shape} differ in shape")
+    batch = cov_p.shape[:-2]
+    s = _rotate_rows(R, _sym_rows(cov_p.reshape(-1, 3, 3))) + _sym_rows(cov_q.reshape(-1, 3, 3))
+    return _rows_to_sym(s).reshape(batch + (3, 3))
 
 
 def inv_sym3(S: np.ndarray, *, rel_tol: float = INV_REL_TOL) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of symmetric positive definite 3x3 matrices by cofactors (adjugate / det).
 
     Args:
-        S: (*, 3, 3) symmetric (the upper triangle is read).
-        rel_tol: determinant guard, the matrix counts as singular unless
+        S: (*, 3, 3) symmetric (the upper triangle is read), any units u.
+        rel_tol: determinant guard; a matrix counts as singular unless
             det > rel_tol (trace / 3)^3.
 
     Returns:
-        inv (*, 3, 3) float64 and ok (*,) bool; where ok is False (non-finite, not positive
-        definite, or near-singular) inv is exactly zero.
+        inv (*, 3, 3) float64 (units 1/u) and ok (*,) bool; where ok is False
+        (non-finite, not positive definite, or near-singular) inv is exactly zero.
     """
     S = _check_sym("inv_sym3", S)
-    inv, ok = _inv_packed(niw.pack_sym3(S), rel_tol)
-    return niw.unpack_sym3(inv), ok
+    batch = S.shape[:-2]
+    inv, ok = _inv_rows(_sym_rows(S.reshape(-1, 3, 3)), rel_tol)
+    return _rows_to_sym(inv).reshape(batch + (3, 3)), ok.reshape(batch)
 
 
-def _chol_upper_packed(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closed-form 3x3 Cholesky of packed A = L L^T; returns U = L^T (N, 3, 3) and ok (N,)."""
-    a00, a11, a22, a01, a02, a12 = (s[..., k] for k in range(6))
+def _chol_upper_rows(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-form 3x3 Cholesky A = L L^T of packed rows; U = L^T as (N, 3, 3), and ok (N,)."""
+    a00, a11, a22, a01, a02, a12 = s
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        l00 = np.sqrt(a00)
-        l10 = a01 / l00
-        l20 = a02 / l00
-        p11 = a11 - l10 * l10
-        l11 = np.sqrt(p11)
-        l21 = (a12 - l20 * l10) / l11
-        p22 = a22 - l20 * l20 - l21 * l21
-        l22 = np.sqrt(p22)
-        U = np.zeros(s.shape[:-1] + (3, 3))
-        U[..., 0, 0], U[..., 0, 1], U[..., 0, 2] = l00, l10, l20
-        U[..., 1, 1], U[..., 1, 2] = l11, l21
-        U[..., 2, 2] = l22
-        ok = (a00 > 0) & (p11 > 0) & (p22 > 0) & np.all(np.isfinite(U), axis=(-2, -1))
-    return U, ok
+        u = np.zeros((9,) + a00.shape)
+        u[0] = np.sqrt(a00)
+        u[1] = a01 / u[0]
+        u[2] = a02 / u[0]
+        p11 = a11 - u[1] * u[1]
+        u[4] = np.sqrt(p11)
+        u[5] = (a12 - u[2] * u[1]) / u[4]
+        p22 = a22 - u[2] * u[2] - u[5] * u[5]
+        u[8] = np.sqrt(p22)
+        ok = (a00 > 0) & (p11 > 0) & (p22 > 0) & np.isfinite(u[1] + u[2] + u[5] + u[8])
+    return np.ascontiguousarray(u.T).reshape(-1, 3, 3), ok
 
 
 def sqrt_information(info: np.ndarray) -> np.ndarray:
     """Upper-triangular square-root information U, ``U^T U = info``, (*, 3, 3) float64, 1/m.
 
-    Positive definite rows use a closed-form 3x3 Cholesky (U = chol(info)^T). Positive
-    semi-definite rank-deficient rows (e.g. a zero-info row) fall back to an eigen
-    decomposition followed by QR, which still gives an upper-triangular U with
-    U^T U = info (a zero row gives U = 0). Non-finite rows give U = 0.
-    Whitened residual: ``e = U @ r``, ``|e|^2 = r^T info r``.
+    Positive definite matrices use a closed-form 3x3 Cholesky (U = chol(info)^T, positive
+    diagonal). Positive semi-definite rank-deficient ones (a zero info included) fall
+    back to an eigen decomposition followed by QR, which still gives an upper-triangular
+    U with U^T U = info (zero info gives U = 0). Non-finite matrices give U = 0.
+    Whitened residual: ``e = U @ r``, ``|e|^2 = r^T info r`` (``slam.types``).
     """
     info = _check_sym("sqrt_information", info)
-    s = niw.pack_sym3(info)
-    U, ok = _chol_upper_packed(s)
+    batch = info.shape[:-2]
+    flat = info.reshape(-1, 3, 3)
+    U, ok = _chol_upper_rows(_sym_rows(flat))
     bad = ~ok
     if np.any(bad):
-        A = info[bad]
+        A = flat[bad]
         finite = np.all(np.isfinite(A), axis=(-2, -1))
         Ub = np.zeros_like(A)
         if np.any(finite):
@@ -247,11 +273,11 @@ def sqrt_information(info: np.ndarray) -> np.ndarray:
             lam, Q = np.linalg.eigh(A)
             M = np.sqrt(np.clip(lam, 0.0, None))[..., :, None] * np.swapaxes(Q, -1, -2)
             Rf = np.linalg.qr(M, mode="r")
-            # QR's R may have negative diagonal entries; flipping the row sign keeps R^T R.
+            # QR's R may have negative diagonal entries; flipping a row's sign keeps R^T R.
             sign = np.where(np.diagonal(Rf, axis1=-2, axis2=-1) < 0, -1.0, 1.0)
             Ub[finite] = Rf * sign[..., :, None]
         U[bad] = Ub
-    return U
+    return U.reshape(batch + (3, 3))
 
 
 def normalise_weights(
@@ -264,7 +290,8 @@ def normalise_weights(
         valid: (N,) bool, optional; default ``weight > 0``.
 
     Returns:
-        (N,) float64 dimensionless copy; all-zero input stays zero.
+        (N,) float64 dimensionless copy; an input with no positive valid entry is returned
+        unchanged (as float64).
     """
     w = np.asarray(weight, dtype=np.float64)
     return w / _reference_weight(w, mode, valid)
@@ -283,27 +310,26 @@ def _reference_weight(w: np.ndarray, mode: str, valid: np.ndarray | None) -> flo
 # --------------------------------------------------------------------------- sensor model
 
 
-def _sensor_cov_packed(
-    points: np.ndarray,
-    f: float,
-    sigma_px: float,
-    axial_coeff: float,
-    axial_floor: float,
+def _sensor_cov_rows(
+    pts: np.ndarray, f: float, sigma_px: float, axial_coeff: float, axial_floor: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ok = np.all(np.isfinite(points), axis=-1) & (z > 0)
-        zs = np.where(ok, z, 1.0)
-        n = np.sqrt(x * x + y * y + zs * zs)
-        rx, ry, rz = np.where(ok, x / n, 0.0), np.where(ok, y / n, 0.0), np.where(ok, zs / n, 1.0)
-    var_axial = (axial_coeff * zs * zs) ** 2 + axial_floor**2
-    var_lat = (zs * sigma_px / f) ** 2
-    k = var_axial - var_lat
-    s = np.stack(
-        [var_lat + k * rx * rx, var_lat + k * ry * ry, var_lat + k * rz * rz,
-         k * rx * ry, k * rx * rz, k * ry * rz],
-        axis=-1,
-    )
+    """Packed rows (6, N) of ``sensor_covariance`` from point rows (3, N), and ok (N,)."""
+    x, y, z = pts
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        ok = np.isfinite(x + y + z) & (z > 0)
+        if not np.all(ok):
+            x, y, z = np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 1.0)
+        inv_n2 = 1.0 / (x * x + y * y + z * z)
+    var_lat = (z * (sigma_px / f)) ** 2
+    var_axial = (axial_coeff * z * z) ** 2 + axial_floor**2
+    k = (var_axial - var_lat) * inv_n2  # (sigma_axial^2 - sigma_lat^2) / |p|^2
+    s = np.empty((6,) + x.shape)
+    s[0] = var_lat + k * x * x
+    s[1] = var_lat + k * y * y
+    s[2] = var_lat + k * z * z
+    s[3] = k * x * y
+    s[4] = k * x * z
+    s[5] = k * y * z
     return s, ok
 
 
@@ -339,9 +365,12 @@ def sensor_covariance(
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim < 1 or pts.shape[-1] != 3:
         raise UncertaintyError(f"sensor_covariance: points must be (*, 3), got {pts.shape}")
-    s, ok = _sensor_cov_packed(pts, f, sigma_px, axial_coeff, axial_floor)
-    s[~ok] = np.nan
-    return niw.unpack_sym3(s)
+    batch = pts.shape[:-1]
+    s, ok = _sensor_cov_rows(
+        np.ascontiguousarray(pts.reshape(-1, 3).T), f, sigma_px, axial_coeff, axial_floor
+    )
+    s[:, ~ok] = np.nan
+    return _rows_to_sym(s).reshape(batch + (3, 3))
 
 
 # --------------------------------------------------------------------------- schemes
@@ -349,16 +378,16 @@ def sensor_covariance(
 
 @dataclass(frozen=True)
 class Scheme:
-    """A named weighting scheme.
+    """A named weighting scheme; ``SCHEMES[name].__doc__`` documents that scheme.
 
     Attributes:
         name: registry key.
         fields: per-point fields it reads from both predictions; an entry that is a tuple
             means "one of these", the first present in both predictions is used.
         options: option name -> default value (keyword arguments of ``compute``).
-        fn: ``fn(n, R, fp, fq, residual, **options) -> (info (n, 6) packed, ok (n,) bool)``;
-            fp / fq hold the sanitised float64 fields, and its docstring, which is also
-            this object's ``__doc__``, documents the scheme.
+        fn: ``fn(n, R, fp, fq, residual, **options) -> (info rows (6, n), ok (n,) bool)``
+            on sanitised float64 fields in the internal row layout (points (3, n), L (9, n),
+            cov (6, n) packed, scalars (n,)); residual rows (3, n) or None.
         uses_residual: whether the residual enters (student_t).
     """
 
@@ -393,56 +422,54 @@ class Scheme:
         return tuple(names)
 
 
-def _iso(w: np.ndarray) -> np.ndarray:
-    return w[..., None] * _EYE6
-
-
 def _uniform(n, R, fp, fq, residual, *, sigma0):
     """Every pair the same isotropic information ``I / sigma0^2`` (sigma0 in m, default 0.01).
 
     Fields: none. The unweighted baseline; equals ``conf`` with c_p = c_q = 1.
     """
-    return _iso(np.full(n, 1.0 / sigma0**2)), np.ones(n, dtype=bool)
+    return _iso_rows(np.full(n, 1.0 / sigma0**2)), np.ones(n, dtype=bool)
 
 
 def _conf(n, R, fp, fq, residual, *, conf_min, sigma0):
     """MASt3R-SLAM-style confidence weighting (Murai et al., CVPR 2025, tracker).
 
     Fields: ``conf``. ``w = sqrt(c_p c_q)`` (the geometric mean, like MASt3R-SLAM's match
-    quality ``Qk = sqrt(Q_f Q_k)``), ``w = 0`` (and valid False) where ``w < conf_min``
-    (default 1.5, MASt3R-SLAM's ``Q_conf``), ``info = w I / sigma0^2`` with sigma0 the
-    per-axis noise of a unit-confidence pair (m, default 0.01). Confidence has no variance
-    semantics, so sigma0 only sets the absolute scale.
+    quality ``Qk = sqrt(Q_f Q_k)``); pairs with ``w < conf_min`` (default 1.5,
+    MASt3R-SLAM's ``Q_conf``) get zero weight and valid False; ``info = w I / sigma0^2``
+    with sigma0 the per-axis noise of a unit-confidence pair (m, default 0.01).
+    Confidence has no variance semantics, so sigma0 only sets the absolute scale.
     """
     w = np.sqrt(fp["conf"] * fq["conf"])
-    ok = (fp["conf"] > 0) & (fq["conf"] > 0) & (w >= conf_min)
-    return _iso(np.where(ok, w, 0.0) / sigma0**2), ok
+    ok = w >= conf_min
+    return _iso_rows(np.where(ok, w, 0.0) * (1.0 / sigma0**2)), ok
 
 
 def _sensor(n, R, fp, fq, residual, *, f, sigma_px, axial_coeff, axial_floor, use_cov):
     """Depth-sensor noise model: full ``info = (R C_p R^T + C_q)^-1``.
 
     Fields: ``points``. C from ``sensor_covariance`` (axial 1.425e-3 z^2 along the ray with
-    a floor ``axial_floor``, lateral ``z sigma_px / f``; options f = 525 px, sigma_px = 0.5,
-    axial_coeff, axial_floor = 1e-3 m). With ``use_cov=True`` and a ``cov`` field in both
-    predictions, those covariances are used instead of recomputing (e.g. a sensor predictor
-    with other parameters). Default False: a ``cov`` field may come from another source
-    (a Gaussian head) and would silently change the meaning of the scheme.
+    a floor, lateral ``z sigma_px / f``; options f = 525 px, sigma_px = 0.5 px,
+    axial_coeff = 1.425e-3 1/m, axial_floor = 1e-3 m). With ``use_cov=True`` and a ``cov``
+    field in both predictions, those covariances are used instead of recomputing (e.g. a
+    sensor predictor with other parameters). The default is False because a ``cov`` field
+    may come from another source (a Gaussian head) and would silently change the scheme.
     """
     if use_cov and "cov" in fp and "cov" in fq:
-        sp, sq = niw.pack_sym3(fp["cov"]), niw.pack_sym3(fq["cov"])
-        ok = _pd_packed(sp) & _pd_packed(sq)
+        sp, sq = fp["cov"], fq["cov"]
+        ok = np.ones(n, dtype=bool)
     else:
-        sp, okp = _sensor_cov_packed(fp["points"], f, sigma_px, axial_coeff, axial_floor)
-        sq, okq = _sensor_cov_packed(fq["points"], f, sigma_px, axial_coeff, axial_floor)
+        sp, okp = _sensor_cov_rows(fp["points"], f, sigma_px, axial_coeff, axial_floor)
+        sq, okq = _sensor_cov_rows(fq["points"], f, sigma_px, axial_coeff, axial_floor)
         ok = okp & okq
-    info, inv_ok = _inv_packed(_rotate_packed(R, sp) + sq)
+    info, inv_ok = _inv_rows(_rotate_rows(R, sp) + sq)
     return info, ok & inv_ok
 
 
 def _niw_decompositions(fp, fq, variant):
-    dp = niw.decompose(fp["kappa"], fp["nu"], fp["L"], variant, check=False)
-    dq = niw.decompose(fq["kappa"], fq["nu"], fq["L"], variant, check=False)
+    if variant not in niw.VARIANTS:
+        raise UnknownNameError("NIW decomposition variant", variant, niw.VARIANTS)
+    dp = niw._decompose_rows(fp["kappa"], fp["nu"], fp["L"], variant)
+    dq = niw._decompose_rows(fq["kappa"], fq["nu"], fq["L"], variant)
     return dp, dq
 
 
@@ -451,14 +478,14 @@ def _make_niw_isotropic(readout: str) -> Callable:
         dp, dq = _niw_decompositions(fp, fq, variant)
         tr = dp.readout(readout) + dq.readout(readout)
         ok = np.isfinite(tr) & (tr > 0)
-        return _iso(np.where(ok, 3.0 / np.where(ok, tr, 1.0), 0.0)), ok
+        return _iso_rows(np.divide(3.0, tr, out=np.zeros_like(tr), where=ok)), ok
 
     scheme.__doc__ = f"""Isotropic Trust3R weight from the NIW {readout} covariance.
 
     Fields: ``kappa``, ``nu``, ``L``. With S_p, S_q the {readout} covariances of the two
-    points (``uncertainty.niw.decompose``, option ``variant`` = "paper" (default) or
+    points (``uncertainty.niw.decompose``; option ``variant`` = "paper" (default) or
     "public_code"), ``w = 1 / (tr S_p + tr S_q)`` -- the trace of the fused pair covariance
-    R S_p R^T + S_q, which is rotation invariant -- and ``info = 3 w I`` (weight = 3 w).
+    R S_p R^T + S_q, which is rotation invariant -- and ``info = 3 w I`` (so weight = 3 w).
     The factor 3 makes it equal to ``niw_full``'s inverse when both covariances are
     isotropic, so the two are on the same scale. The paper ranks by the epistemic trace
     (TRUST3R.md section 2), i.e. ``niw_epi``.
@@ -469,55 +496,59 @@ def _make_niw_isotropic(readout: str) -> Callable:
 def _niw_full(n, R, fp, fq, residual, *, readout, variant):
     """Full Trust3R information ``W = (R S_p R^T + S_q)^-1`` from NIW covariances.
 
-    Fields: ``kappa``, ``nu``, ``L``. S = the chosen decomposition covariance, option
+    Fields: ``kappa``, ``nu``, ``L``. S = the chosen decomposition covariance: option
     ``readout`` in "aleatoric", "epistemic", "total" (default "total" = the Student-t
-    predictive covariance Cov[x], the covariance a Gaussian factor should use), option
-    ``variant`` "paper" (default) or "public_code" (diagonal).
+    predictive covariance Cov[x] under the paper variant, the covariance a Gaussian factor
+    should use); option ``variant`` "paper" (default) or "public_code" (diagonal S).
     """
+    if readout not in niw.READOUTS:
+        raise UnknownNameError("NIW readout", readout, niw.READOUTS)
     dp, dq = _niw_decompositions(fp, fq, variant)
-    fused = _rotate_packed(R, dp.packed(readout)) + dq.packed(readout)
-    return _inv_packed(fused)
+    sp = np.moveaxis(dp.packed(readout), -1, 0)
+    sq = np.moveaxis(dq.packed(readout), -1, 0)
+    return _inv_rows(_rotate_rows(R, sp) + sq)
 
 
 def _student_t(n, R, fp, fq, residual):
     """Student-t IRLS weights from the NIW predictives (Lange et al., JASA 1989).
 
     Fields: ``kappa``, ``nu``, ``L``. Per point the predictive is t(nu_t, m, Sigma_t)
-    (``uncertainty.niw.predictive``). The pair is approximated by one t with scale
-    ``Sigma = R Sigma_t,p R^T + Sigma_t,q`` (a sum of t's is not a t; this is the usual
-    moment-free approximation) and dof ``nu_t = min(nu_t,p, nu_t,q)`` (the heavier tail
-    dominates). With ``delta = r^T Sigma^-1 r`` for the given residual, the EM / IRLS weight
-    is ``w = (nu_t + 3) / (nu_t + delta)`` and ``info = w Sigma^-1``. ``residual=None``
-    means delta = 0, i.e. the weight at the mode, ``(nu_t + 3) / nu_t``. Pairs with a
-    non-finite residual are invalid.
+    (``uncertainty.niw.predictive``, Sigma_t the scale matrix). The pair is approximated
+    by one t with scale ``Sigma = R Sigma_t,p R^T + Sigma_t,q`` (a sum of t's is not a t;
+    this is the usual approximation) and dof ``nu_t = min(nu_t,p, nu_t,q)`` (the heavier
+    tail dominates). With ``delta = r^T Sigma^-1 r`` for the given residual r, the EM /
+    IRLS weight is ``w = (nu_t + 3) / (nu_t + delta)`` and ``info = w Sigma^-1``.
+    ``residual=None`` means delta = 0, i.e. the weight at the mode, ``(nu_t + 3) / nu_t``.
+    Pairs with a non-finite residual are invalid.
     """
-    sp = niw.psi_packed(fp["L"]) * ((fp["kappa"] + 1) / (fp["kappa"] * (fp["nu"] - 2)))[:, None]
-    sq = niw.psi_packed(fq["L"]) * ((fq["kappa"] + 1) / (fq["kappa"] * (fq["nu"] - 2)))[:, None]
-    inv, ok = _inv_packed(_rotate_packed(R, sp) + sq)
-    nu_t = np.minimum(fp["nu"], fq["nu"]) - 2.0
+
+    def scale_rows(fields):
+        nu_t = fields["nu"] - (niw.D - 1)
+        return niw.psi_rows(fields["L"]) * ((fields["kappa"] + 1.0) / (fields["kappa"] * nu_t))
+
+    inv, ok = _inv_rows(_rotate_rows(R, scale_rows(fp)) + scale_rows(fq))
+    nu_t = np.minimum(fp["nu"], fq["nu"]) - (niw.D - 1)
     if residual is None:
-        delta = np.zeros_like(nu_t)
+        delta = 0.0
     else:
-        r_ok = np.all(np.isfinite(residual), axis=-1)
+        r_ok = np.isfinite(residual[0] + residual[1] + residual[2])
         ok = ok & r_ok
-        delta = _quad_packed(inv, np.where(r_ok[:, None], residual, 0.0))
-    w = (nu_t + 3.0) / (nu_t + delta)
-    return inv * w[:, None], ok
+        delta = _quad_rows(inv, np.where(r_ok, residual, 0.0))
+    inv *= (nu_t + 3.0) / (nu_t + delta)
+    return inv, ok
 
 
 def _hetero(n, R, fp, fq, residual):
-    """Heteroscedastic Gaussian head: info = (R C_p R^T + C_q)^-1.
+    """Heteroscedastic Gaussian head: ``info = (R C_p R^T + C_q)^-1``.
 
-    Fields: ``cov`` (N, 3, 3) or, if not both predictions carry it, ``var`` (N,) isotropic
+    Fields: ``cov`` (N, 3, 3), or, if not both predictions carry it, ``var`` (N,) isotropic
     (then C = var I and info = I / (var_p + var_q) exactly).
     """
     if "cov" in fp:
-        sp, sq = niw.pack_sym3(fp["cov"]), niw.pack_sym3(fq["cov"])
-        info, ok = _inv_packed(_rotate_packed(R, sp) + sq)
-        return info, ok & _pd_packed(sp) & _pd_packed(sq)
+        return _inv_rows(_rotate_rows(R, fp["cov"]) + fq["cov"])
     tot = fp["var"] + fq["var"]
-    ok = (fp["var"] > 0) & (fq["var"] > 0)
-    return _iso(np.where(ok, 1.0 / np.where(ok, tot, 1.0), 0.0)), ok
+    ok = np.isfinite(tot) & (tot > 0)
+    return _iso_rows(np.divide(1.0, tot, out=np.zeros_like(tot), where=ok)), ok
 
 
 _NIW = ("kappa", "nu", "L")
@@ -549,35 +580,51 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
 # --------------------------------------------------------------------------- validity
 
 
-def _field_ok(name: str, value: np.ndarray) -> np.ndarray:
-    """(N,) bool per-point domain check of one field."""
-    with np.errstate(invalid="ignore"):
+def _to_rows(name: str, value: np.ndarray) -> np.ndarray:
+    """A checked (N, ...) field in the internal layout: points (3, N), L (9, N), cov (9, N)."""
+    if name == "points":
+        return np.ascontiguousarray(value.T)
+    if name in ("L", "cov"):
+        return niw.matrix_rows(value)
+    return value
+
+
+def _rows_ok(name: str, v: np.ndarray) -> np.ndarray:
+    """(N,) bool per-point domain check of one field in the row layout (``_to_rows``)."""
+    with np.errstate(invalid="ignore", over="ignore"):
         if name == "valid":
-            return value.astype(bool)
-        finite = np.all(np.isfinite(value.reshape(value.shape[0], -1)), axis=-1)
+            return v
         if name in ("conf", "kappa", "var"):
-            return finite & (value > 0)
+            return np.isfinite(v) & (v > 0)
         if name == "nu":
-            return finite & (value > niw.D + 1)
+            return np.isfinite(v) & (v > niw.D + 1)
+        if name == "points":
+            return np.isfinite(v[0] + v[1] + v[2])
         if name == "L":
-            diag = np.stack([value[:, 0, 0], value[:, 1, 1], value[:, 2, 2]], axis=-1)
-            upper = np.stack([value[:, 0, 1], value[:, 0, 2], value[:, 1, 2]], axis=-1)
-            return finite & np.all(diag > 0, axis=-1) & np.all(upper == 0, axis=-1)
+            return (
+                np.isfinite(v[0] + v[3] + v[4] + v[6] + v[7] + v[8])
+                & (v[0] > 0) & (v[4] > 0) & (v[8] > 0)
+                & (v[1] == 0) & (v[2] == 0) & (v[5] == 0)
+            )
         if name == "cov":
-            sym = np.all(np.abs(value - np.swapaxes(value, -1, -2)) <=
-                         1e-9 * np.abs(value).max(axis=(-2, -1), keepdims=True), axis=(-2, -1))
-            return finite & sym & _pd_packed(niw.pack_sym3(value))
-        return finite
+            tol = 1e-9 * (np.abs(v[0]) + np.abs(v[4]) + np.abs(v[8]))
+            sym = (
+                (np.abs(v[1] - v[3]) <= tol)
+                & (np.abs(v[2] - v[6]) <= tol)
+                & (np.abs(v[5] - v[7]) <= tol)
+            )
+            return sym & _pd_rows(v[niw._FLAT_OF_PACKED])
+    raise UnknownNameError("per-point field", name, FIELD_SHAPES)
 
 
-def _gather(pred: Mapping, which: str, names) -> tuple[dict[str, np.ndarray], int]:
-    """Float64 copies of the named fields with shape checks; returns (fields, N)."""
+def _gather(pred: Mapping, which: str, names) -> tuple[dict[str, np.ndarray], int | None]:
+    """Shape-checked arrays of the named fields (dtype untouched); returns (fields, N)."""
     out: dict[str, np.ndarray] = {}
     n = None
     for name in names:
         if name not in FIELD_SHAPES:
             raise UnknownNameError("per-point field", name, FIELD_SHAPES)
-        value = np.asarray(pred[name], dtype=bool if name == "valid" else np.float64)
+        value = np.asarray(pred[name])
         tail = FIELD_SHAPES[name]
         if value.ndim != 1 + len(tail) or value.shape[1:] != tail:
             expected = "(N, " + ", ".join(map(str, tail)) + ")" if tail else "(N,)"
@@ -597,9 +644,9 @@ def _gather(pred: Mapping, which: str, names) -> tuple[dict[str, np.ndarray], in
 def validity_mask(pred: Mapping, fields=None) -> np.ndarray:
     """(N,) bool: the ``valid`` flag (if present) and per-point domain checks of ``fields``.
 
-    Checks: finiteness of every field; conf, kappa, var > 0; nu > 4; L lower triangular
-    with positive diagonal; cov symmetric positive definite. ``fields`` defaults to every
-    known field present in ``pred``.
+    Checks: every field finite; conf, kappa, var > 0; nu > 4; L lower triangular with a
+    positive diagonal; cov symmetric (to 1e-9 relative) positive definite. ``fields``
+    defaults to every known field present in ``pred``.
     """
     names = [k for k in FIELD_SHAPES if k in pred] if fields is None else list(fields)
     if "valid" in pred and "valid" not in names:
@@ -609,8 +656,12 @@ def validity_mask(pred: Mapping, fields=None) -> np.ndarray:
     values, n = _gather(pred, "pred", names)
     ok = np.ones(n, dtype=bool)
     for name, value in values.items():
-        ok &= _field_ok(name, value)
+        ok &= _rows_ok(name, _to_rows(name, _as_dtype(name, value)))
     return ok
+
+
+def _as_dtype(name: str, value: np.ndarray) -> np.ndarray:
+    return np.asarray(value, dtype=bool if name == "valid" else np.float64)
 
 
 # --------------------------------------------------------------------------- compute
@@ -623,7 +674,7 @@ class WeightResult:
     Attributes:
         info: (N, 3, 3) float64 information of r = R_i_j p + t - q, m^-2, frame i.
         weight: (N,) float64 ``trace(info) / 3`` (m^-2; dimensionless after ``normalise``).
-        valid: (N,) bool, False where inputs were invalid (then info = 0, weight = 0).
+        valid: (N,) bool, False where inputs were invalid (then info = 0 and weight = 0).
         scheme: the scheme's name.
     """
 
@@ -658,10 +709,9 @@ def compute(
         R_i_j: (3, 3) current rotation, frame j -> frame i.
         pred_p: fields of the frame-j points (module docstring), each (N, ...).
         pred_q: fields of the frame-i points, same N.
-        residual: (N, 3) r = R_i_j p + t - q in metres, frame i; only ``student_t`` reads it.
+        residual: (N, 3) r = R_i_j p + t - q, metres, frame i; only ``student_t`` reads it.
         normalise: None, or a ``NORMALISE_MODES`` entry: divide info and weight by the
-            mean / max / median weight of the valid pairs (relative weighting kept; the
-            result is then dimensionless up to the residual's units).
+            mean / max / median weight of the valid pairs (relative weighting kept).
         **options: the scheme's options (``SCHEMES[scheme].options`` lists them with their
             defaults); an unknown option raises.
 
@@ -684,46 +734,76 @@ def compute(
     needed = list(sch.resolve_fields(pred_p, pred_q))
     if scheme == "sensor" and opts["use_cov"] and "cov" in pred_p and "cov" in pred_q:
         needed.append("cov")
-    extra = [k for k in ("points", "valid") if k not in needed]
-    fields_p, n_p = _gather(pred_p, "pred_p", needed + [k for k in extra if k in pred_p])
-    fields_q, n_q = _gather(pred_q, "pred_q", needed + [k for k in extra if k in pred_q])
-    if n_p is None or n_q is None:
+    gathered, ns = [], []
+    for which, pred in (("pred_p", pred_p), ("pred_q", pred_q)):
+        names = needed + [k for k in ("points", "valid") if k in pred and k not in needed]
+        fields, n = _gather(pred, which, names)
+        gathered.append(fields)
+        ns.append(n)
+    if ns[0] is None or ns[1] is None:
         raise UncertaintyError(
             f"scheme {scheme!r}: cannot tell the number of pairs, pred_p / pred_q carry no "
             f"per-point field (e.g. 'points')"
         )
-    if n_p != n_q:
-        raise UncertaintyError(f"pred_p has {n_p} points but pred_q has {n_q}")
-    n = n_p
+    if ns[0] != ns[1]:
+        raise UncertaintyError(f"pred_p has {ns[0]} points but pred_q has {ns[1]}")
+    n = ns[0]
     if residual is not None:
-        residual = np.asarray(residual, dtype=np.float64)
+        residual = np.asarray(residual)
         if residual.shape != (n, 3):
             raise UncertaintyError(f"residual: expected shape ({n}, 3), got {residual.shape}")
+    use_residual = residual is not None and sch.uses_residual
 
-    ok = np.ones(n, dtype=bool)
-    for fields in (fields_p, fields_q):
-        for name, value in fields.items():
-            ok &= _field_ok(name, value)
-    for fields in (fields_p, fields_q):
-        for name in list(fields):
-            if name == "valid":
-                continue
-            safe = np.broadcast_to(_SAFE[name], fields[name].shape[1:])
-            fields[name] = np.where(
-                ok.reshape((n,) + (1,) * (fields[name].ndim - 1)), fields[name], safe
-            )
-
-    with np.errstate(all="ignore"):
-        info6, scheme_ok = sch.fn(
-            n, R, fields_p, fields_q, residual if sch.uses_residual else None, **opts
+    info = np.empty((n, 3, 3))
+    weight = np.empty(n)
+    ok = np.empty(n, dtype=bool)
+    # Chunks keep every intermediate array cache-resident (about 2x faster for N ~ 3e5).
+    for start in range(0, n, _CHUNK):
+        sl = slice(start, min(start + _CHUNK, n))
+        info_rows, ok[sl] = _compute_chunk(
+            sch,
+            R,
+            [{k: v[sl] for k, v in fields.items()} for fields in gathered],
+            residual[sl] if use_residual else None,
+            opts,
         )
-    ok &= scheme_ok & np.all(np.isfinite(info6), axis=-1)
-    info6 = np.where(ok[:, None], info6, 0.0)
-    weight = (info6[:, 0] + info6[:, 1] + info6[:, 2]) / 3.0
+        weight[sl] = (info_rows[0] + info_rows[1] + info_rows[2]) * (1.0 / 3.0)
+        info[sl] = _rows_to_sym(info_rows)
     if normalise is not None:
         ref = _reference_weight(weight, normalise, ok)
-        info6, weight = info6 / ref, weight / ref
+        info /= ref
+        weight /= ref
     n_bad = int(n - np.count_nonzero(ok))
     if n_bad:
         logger.debug("scheme %s: %d of %d pairs invalid (zero weight)", scheme, n_bad, n)
-    return WeightResult(info=niw.unpack_sym3(info6), weight=weight, valid=ok, scheme=scheme)
+    return WeightResult(info=info, weight=weight, valid=ok, scheme=scheme)
+
+
+def _compute_chunk(sch: Scheme, R, chunks, residual, opts) -> tuple[np.ndarray, np.ndarray]:
+    """One chunk of ``compute``: validity, sanitising, the scheme; (info rows (6, c), ok (c,))."""
+    rows = [
+        {name: _to_rows(name, _as_dtype(name, value)) for name, value in fields.items()}
+        for fields in chunks
+    ]
+    c = next(iter(rows[0].values())).shape[-1]
+    ok = np.ones(c, dtype=bool)
+    for fields in rows:
+        for name, value in fields.items():
+            ok &= _rows_ok(name, value)
+    r_rows = None if residual is None else np.ascontiguousarray(
+        np.asarray(residual, dtype=np.float64).T
+    )
+    for fields in rows:
+        fields.pop("valid", None)
+        if "cov" in fields:
+            fields["cov"] = fields["cov"][niw._FLAT_OF_PACKED]
+        if not np.all(ok):
+            for name, value in fields.items():
+                safe = _SAFE_ROWS[name]
+                fields[name] = np.where(ok, value, safe[:, None] if np.ndim(safe) else safe)
+    with np.errstate(all="ignore"):
+        info, scheme_ok = sch.fn(c, R, rows[0], rows[1], r_rows, **opts)
+        ok &= scheme_ok & np.isfinite(info[0] + info[1] + info[2] + info[3] + info[4] + info[5])
+    if not np.all(ok):
+        info = np.where(ok, info, 0.0)
+    return info, ok

@@ -109,16 +109,16 @@ def test_loop_closure_reduces_end_point_drift(config, closes):
         assert drift_opt > 0.9 * drift_odo
 
 
-def _isam_vs_batch(threshold):
+def _isam_vs_batch(threshold, skip=1, update_each=True, updates=8, extra=None):
     rng = np.random.default_rng(2)
     truth = circle_poses(6, arc_deg=200.0)
     cons = [edge(rng, k, k + 1, se3_inv(truth[k]) @ truth[k + 1], m=200) for k in range(5)]
     cons.append(edge(rng, 5, 0, se3_inv(truth[5]) @ truth[0], m=200, kind="loop"))
     init = [truth[0]] + [perturb(rng, T, 0.15, 0.2) for T in truth[1:]]
-    config = dataclasses.replace(PLAIN, isam_relinearize_threshold=threshold)
-    incremental = build(config, init, cons)
-    for _ in range(8):
-        incremental.update()
+    config = dataclasses.replace(PLAIN, isam_relinearize_threshold=threshold, relinearize_skip=skip)
+    incremental = build(config, init, cons, update_each=update_each)
+    for _ in range(updates):
+        incremental.update(extra_iterations=extra)
     batch = build(config, init, cons, update_each=False)
     batch.optimize_batch()
     return incremental.poses(), batch.poses(), truth
@@ -135,6 +135,15 @@ def test_isam2_without_relinearisation_does_not_match():
     """Negative control: a threshold nobody reaches freezes the first linearisation."""
     inc, bat, _ = _isam_vs_batch(threshold=1e6)
     assert max(np.abs(inc[kf] - bat[kf]).max() for kf in bat) > 1e-3
+
+
+@pytest.mark.parametrize(("skip", "matches"), [(1, True), (10, False)])
+def test_relinearize_skip_reaches_isam2(skip, matches):
+    """All factors at once, then 6 single iSAM2 steps: with relinearizeSkip=1 each step is a
+    Gauss-Newton iteration; with GTSAM's default 10 none of them relinearises."""
+    inc, bat, _ = _isam_vs_batch(0.01, skip=skip, update_each=False, updates=6, extra=0)
+    gap = max(np.abs(inc[kf] - bat[kf]).max() for kf in bat)
+    assert (gap < 1e-6) if matches else (gap > 1e-3)
 
 
 def test_between_summary_agrees_with_dense_when_info_is_gauss_newton_hessian():
@@ -178,6 +187,10 @@ def test_marginal_covariance_spd_shrinks_with_points_and_deflation():
         graph.add_constraint(c)
         graph.update()
         cov = graph.marginal_covariance(1)
+        # Relative edges carry no absolute information: keyframe 0 keeps its prior.
+        np.testing.assert_allclose(
+            graph.marginal_covariance(0), np.eye(6) * 1e-12, rtol=1e-6, atol=1e-20
+        )
         assert np.allclose(cov, cov.T, rtol=1e-9, atol=1e-18)
         assert np.all(np.linalg.eigvalsh(cov) > 0)
         # With the first pose fixed, the second's covariance is the inverse edge information
@@ -250,6 +263,11 @@ def test_errors_are_slam_errors():
         graph.add_constraint(dataclasses.replace(c, j=1, kind="odo"))
     with pytest.raises(SlamError, match=r"constraint \(0, 1\): info"):
         graph.add_constraint(dataclasses.replace(c, j=1, info=np.zeros((6, 6))))
+    # One point constrains 3 of 6 DoF: GTSAM's indeterminant system surfaces as SlamError.
+    one = edge(np.random.default_rng(0), 0, 1, np.eye(4), m=1)
+    graph.add_constraint(one)
+    with pytest.raises(SlamError, match="iSAM2 update failed"):
+        graph.update()
     with pytest.raises(SlamError, match="valid: \\('dense', 'between'\\)"):
         BackendConfig(factor="sparse")
     with pytest.raises(SlamError, match="valid: 'huber', 'cauchy'"):

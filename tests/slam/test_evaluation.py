@@ -316,17 +316,20 @@ def test_rpe_per_second_skips_pairs_without_nearby_ground_truth():
 # ---------------------------------------------------------------- association
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
-    est=st.lists(st.integers(0, 400), min_size=1, max_size=25, unique=True),
-    gt=st.lists(st.integers(0, 400), min_size=1, max_size=40, unique=True),
+    est=st.lists(st.integers(0, 200), min_size=1, max_size=30, unique=True),
+    gt=st.lists(st.integers(0, 200), min_size=1, max_size=40, unique=True),
 )
 def test_association_matches_tum_associate_py(est, gt):
-    # Stamps on a 5 ms grid make ties and the strict bound (< 0.02 s) occur often.
-    est_t = np.sort(np.array(est, dtype=float)) * 0.005 + 100.0
-    gt_t = np.sort(np.array(gt, dtype=float)) * 0.005 + 100.0
-    i_est, i_gt = associate(est_t, gt_t, max_diff=0.02)
-    expected = tum_associate_reference(list(gt_t), list(est_t), 0.02)
+    # Stamps on an exact binary grid (1/256 s) so that ties in the time difference and
+    # differences equal to the window (strictly excluded by TUM) really occur.
+    step = 1.0 / 256.0
+    max_diff = 5 * step
+    est_t = np.sort(np.array(est, dtype=float)) * step + 100.0
+    gt_t = np.sort(np.array(gt, dtype=float)) * step + 100.0
+    i_est, i_gt = associate(est_t, gt_t, max_diff=max_diff)
+    expected = tum_associate_reference(list(gt_t), list(est_t), max_diff)
     assert sorted(zip(gt_t[i_gt].tolist(), est_t[i_est].tolist())) == expected
     assert np.all(np.diff(i_est) > 0)
 

@@ -217,7 +217,7 @@ def test_point_irls_rejects_gross_outliers(rng):
     errs = {}
     for robust in (None, "huber", "cauchy"):
         res = DensePairResidual(corr, robust=robust, k=3.0)
-        T, _ = res.minimise_relative(np.eye(4) @ T_i_j_true @ random_pose(rng, 0.02, 0.02), 50)
+        T, _ = res.minimise_relative(T_i_j_true @ random_pose(rng, 0.02, 0.02), 50)
         errs[robust] = np.abs(se3_inv(T_i_j_true) @ T - np.eye(4)).max()
     assert errs["cauchy"] < 2e-3 and errs["huber"] < 0.3 * errs[None]
     assert errs[None] > 5e-3
