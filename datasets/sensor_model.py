@@ -227,23 +227,27 @@ def _block_uniform(rng: np.random.Generator, shape: tuple[int, int], block: int)
 
 
 def _flying_pixels(z: np.ndarray, config: KinectConfig, rng: np.random.Generator) -> np.ndarray:
-    """Mix depths across depth edges: on an edge pixel z -> z + u (z_nb - z), u ~ U(0, 1)."""
-    finite = np.where(np.isfinite(z), z, 0.0)
-    best = np.zeros_like(finite)
-    for axis, shift in ((0, 1), (0, -1), (1, 1), (1, -1)):
-        diff = np.roll(finite, shift, axis=axis) - finite
-        # np.roll wraps around: the wrapped row/column is no neighbour.
-        edge_index = 0 if shift == 1 else -1
-        if axis == 0:
-            diff[edge_index, :] = 0.0
-        else:
-            diff[:, edge_index] = 0.0
-        best = np.where(np.abs(diff) > np.abs(best), diff, best)
-    threshold = config.edge_jump_abs_m + config.edge_jump_rel * finite
-    edge = (np.abs(best) > threshold) & np.isfinite(z) & (finite > 0.0)
-    fly = edge & (rng.random(z.shape, dtype=np.float32) < config.flying_pixel_prob)
+    """Mix depths across depth edges: on an edge pixel ``z -> z + u (z_nb - z)``, u ~ U(0, 1).
+
+    ``z_nb`` is the 4-neighbour with the largest jump; an edge is a jump larger than
+    ``edge_jump_abs_m + edge_jump_rel z``. ``z`` is (H, W) float32 with 0 for no surface.
+    """
+    best = np.zeros_like(z)
+    for axis in (0, 1):
+        diff = np.diff(z, axis=axis)  # z[k + 1] - z[k]
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (0, 1)
+        fwd = np.pad(diff, pad)  # neighbour after minus self
+        pad[axis] = (1, 0)
+        bwd = -np.pad(diff, pad)  # neighbour before minus self
+        for cand in (fwd, bwd):
+            np.copyto(best, cand, where=np.abs(cand) > np.abs(best))
+    edge = (np.abs(best) > config.edge_jump_abs_m + config.edge_jump_rel * z) & (z > 0.0)
     u = rng.random(z.shape, dtype=np.float32)
-    return np.where(fly, z + u * best, z).astype(np.float32)
+    # One uniform decides (u < p) and, rescaled, the mixing weight: both stay U(0, 1).
+    fly = edge & (u < config.flying_pixel_prob)
+    weight = u / np.float32(max(config.flying_pixel_prob, 1e-9))
+    return np.where(fly, z + weight * best, z)
 
 
 def simulate_kinect_depth(
@@ -254,6 +258,11 @@ def simulate_kinect_depth(
     pixel_scale: float = 1.0,
 ) -> np.ndarray:
     """Depth image a Kinect v1 returns for the rendered surfaces.
+
+    Order of effects: what the IR camera ranges (glass: the surface behind, a hole, or the
+    glass), lateral pixel shift, flying pixels at edges, axial noise and disparity
+    quantisation, then holes (glossy highlight, grazing angle, IR absorption, projector
+    shadow, range).
 
     Args:
         surfaces: per-pixel render of the depth camera's rays (see :class:`SurfaceRender`).
@@ -267,71 +276,67 @@ def simulate_kinect_depth(
         nothing.
     """
     h, w = surfaces.depth.shape
-    transparent = surfaces.transparent.astype(bool)
-    u_tr = rng.random((h, w), dtype=np.float32)
+    n = h * w
+    transparent = surfaces.transparent.ravel().astype(bool)
+    u_tr = rng.random(n, dtype=np.float32)
     see_through = transparent & (u_tr < config.transparent_see_through_prob)
-    tr_hole = transparent & ~see_through & (
+    hole = transparent & ~see_through & (
         u_tr < config.transparent_see_through_prob + config.transparent_hole_prob
     )
-    # What the IR camera ranges: the opaque surface behind, unless the glass itself
-    # returns the pattern (transparent, neither see-through nor a hole).
-    opaque_view = ~transparent | see_through
-    z = np.where(opaque_view, surfaces.depth_behind, surfaces.depth).astype(np.float32)
-    cos = np.where(opaque_view, surfaces.cos_behind, surfaces.cos_incidence).astype(np.float32)
-    lit = np.where(opaque_view, surfaces.projector_lit, True)
-    dropout_p = np.where(opaque_view, surfaces.ir_dropout_prob, 0.0).astype(np.float32)
-    glossy = surfaces.glossy.astype(bool) & opaque_view
-    hole = tr_hole.copy()
-    theta = np.arccos(np.clip(cos, 0.0, 1.0))
+    # The IR camera ranges the opaque surface behind, unless the glass itself returns the
+    # pattern (transparent, neither seen through nor a hole).
+    glass_return = transparent & ~see_through & ~hole
+    z = np.where(glass_return, surfaces.depth.ravel(), surfaces.depth_behind.ravel())
+    cos = np.where(glass_return, surfaces.cos_incidence.ravel(), surfaces.cos_behind.ravel())
+    lit = surfaces.projector_lit.ravel() | glass_return
+    dropout_p = np.where(glass_return, 0.0, surfaces.ir_dropout_prob.ravel())
+    glossy = surfaces.glossy.ravel() & ~glass_return
+    z = np.where(np.isfinite(z), z, 0.0).astype(np.float32)
+    cos = np.clip(cos, 0.0, 1.0).astype(np.float32)
+    theta = np.arccos(cos)
 
     if config.lateral_noise:
-        sigma_l = kinect_lateral_sigma_px(theta) * pixel_scale
+        sigma_l = (kinect_lateral_sigma_px(theta) * pixel_scale).astype(np.float32)
         max_shift = max(1, round(config.max_lateral_shift_px * pixel_scale))
-        dv = np.clip(np.rint(rng.standard_normal((h, w)) * sigma_l), -max_shift, max_shift)
-        du = np.clip(np.rint(rng.standard_normal((h, w)) * sigma_l), -max_shift, max_shift)
-        rows = np.clip(np.arange(h)[:, None] + dv.astype(np.int64), 0, h - 1)
-        cols = np.clip(np.arange(w)[None, :] + du.astype(np.int64), 0, w - 1)
-        z, cos, theta = z[rows, cols], cos[rows, cols], theta[rows, cols]
-        lit, dropout_p, glossy, hole = (
-            lit[rows, cols], dropout_p[rows, cols], glossy[rows, cols], hole[rows, cols]
-        )
+        shift = rng.standard_normal((2, n), dtype=np.float32) * sigma_l
+        shift = np.clip(np.rint(shift), -max_shift, max_shift).astype(np.int64)
+        rows = np.clip(np.arange(n) // w + shift[0], 0, h - 1)
+        cols = np.clip(np.arange(n) % w + shift[1], 0, w - 1)
+        src = rows * w + cols
+        z, cos, theta, lit = z[src], cos[src], theta[src], lit[src]
+        dropout_p, glossy, hole = dropout_p[src], glossy[src], hole[src]
 
-    z = _flying_pixels(z, config, rng)
-    finite = np.isfinite(z) & (z > 0.0)
-    z_safe = np.where(finite, z, 1.0).astype(np.float64)
+    z = _flying_pixels(z.reshape(h, w), config, rng).ravel()
+    ranged = z > 0.0
+    z_safe = np.where(ranged, z, np.float32(1.0))
 
     # Axial noise in disparity space, with the quantisation's share of variance removed.
-    fb = config.ir_focal_px * config.baseline_m
+    fb = np.float32(config.ir_focal_px * config.baseline_m)
+    q = np.float32(config.disparity_step_px)
     disparity = fb / z_safe
-    sigma_z = config.measured_sigma(z_safe, theta)
-    sigma_d = sigma_z * disparity / z_safe
-    q = config.disparity_step_px
-    sigma_n = np.sqrt(np.maximum(sigma_d**2 - q**2 / 12.0, 0.0))
-    disparity = disparity + rng.standard_normal((h, w)) * sigma_n
-    disparity = np.maximum(np.rint(disparity / q), 1.0) * q
-    measured = fb / disparity
+    sigma_d = config.measured_sigma(z_safe, theta).astype(np.float32) * disparity / z_safe
+    sigma_n = np.sqrt(np.maximum(sigma_d * sigma_d - q * q / 12.0, 0.0))
+    disparity += rng.standard_normal(n, dtype=np.float32) * sigma_n
+    measured = fb / (np.maximum(np.rint(disparity / q), 1.0) * q)
 
     # Glossy surfaces: the projector's specular highlight saturates or misleads the camera.
-    lobe = np.clip(cos, 0.0, 1.0).astype(np.float64) ** config.glossy_lobe_exponent
-    u_gl = rng.random((h, w))
-    p_corrupt = config.glossy_corrupt_prob * lobe
-    corrupt = glossy & (u_gl < p_corrupt)
-    wrong = corrupt & (u_gl < p_corrupt * config.glossy_wrong_depth_fraction)
-    wrong_depth = config.min_range_m + rng.random((h, w)) * np.maximum(
-        z_safe - config.min_range_m, 0.0
-    )
-    measured = np.where(wrong, wrong_depth, measured)
+    u = rng.random((3, n), dtype=np.float32)
+    p_corrupt = np.float32(config.glossy_corrupt_prob) * cos ** np.float32(
+        config.glossy_lobe_exponent)
+    corrupt = glossy & (u[0] < p_corrupt)
+    wrong = corrupt & (u[0] < p_corrupt * np.float32(config.glossy_wrong_depth_fraction))
+    lo = np.float32(config.min_range_m)
+    measured = np.where(wrong, lo + u[1] * np.maximum(z_safe - lo, 0.0), measured)
     hole |= corrupt & ~wrong
 
-    grazing = np.deg2rad(config.grazing_start_deg), np.deg2rad(config.grazing_full_deg)
-    span = max(grazing[1] - grazing[0], 1e-9)
-    p_grazing = np.clip((theta - grazing[0]) / span, 0.0, 1.0)
-    hole |= rng.random((h, w), dtype=np.float32) < p_grazing
-    hole |= _block_uniform(rng, (h, w), config.dropout_block_px) < dropout_p
-    hole |= ~lit
-    hole |= ~finite
+    start, full = np.deg2rad([config.grazing_start_deg, config.grazing_full_deg])
+    p_grazing = np.clip((theta - start) / max(full - start, 1e-9), 0.0, 1.0)
+    hole |= u[2] < p_grazing
+    hole |= _block_uniform(rng, (h, w), config.dropout_block_px).ravel() < dropout_p
+    hole |= ~lit | ~ranged
     hole |= (measured < config.min_range_m) | (measured > config.max_range_m)
-    return np.where(hole, 0.0, measured).astype(np.float32)
+    measured[hole] = 0.0
+    return measured.reshape(h, w).astype(np.float32, copy=False)
 
 
 __all__ = [

@@ -633,7 +633,9 @@ class SceneRenderer:
 
     def _first_hits(self, T_w_c: np.ndarray, K: np.ndarray, width: int, height: int) -> _Hits:
         T_w_c = np.asarray(T_w_c, dtype=np.float64)
-        dirs = self._camera_dirs(K, width, height) @ T_w_c[:3, :3].T.astype(np.float32)
+        # einsum, not a BLAS matmul: OpenBLAS threads fight Open3D's thread pool.
+        dirs = np.einsum("nj,ij->ni", self._camera_dirs(K, width, height),
+                         T_w_c[:3, :3].astype(np.float32))
         origin = T_w_c[:3, 3].astype(np.float32)
         t, gid, normal = self._cast(self._scene, origin, dirs)
         prim = np.minimum(gid, len(self.room.primitives)).astype(np.int64)

@@ -15,8 +15,8 @@ What is TUM-compatible, and why it is not all plain evo:
   max_diff``, taken greedily by smallest time difference, each stamp used at most once.
   evo's ``associate_trajectories`` instead snaps every pose of the shorter trajectory to
   its nearest neighbour (a stamp can be used twice); on fr1_rpy and fr2_desk that gives
-  different pairs and an ATE that misses the benchmark's number. The matched poses are
-  fed to evo for alignment (Umeyama) and APE.
+  different pairs (fr2_desk RGB-D SLAM: 0.095114 m instead of the benchmark's 0.095053).
+  The matched poses are fed to evo for alignment (Umeyama) and APE.
 - Repeated timestamps keep their last pose, as the TUM tools' dict-based readers do (the
   fr2 ground truths contain a few).
 - Per-second RPE ports ``evaluate_rpe.py --fixed_delta --delta 1 --delta_unit s`` (evo
@@ -34,6 +34,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
+from typing import ClassVar
 
 import numpy as np
 from evo.core import metrics
@@ -167,6 +168,8 @@ def associate(
     Returns:
         ``(idx_est (K,), idx_gt (K,))`` int64 indices, ordered by estimate time.
     """
+    if not (math.isfinite(max_diff) and max_diff > 0):
+        raise EvaluationError(f"max_diff must be a positive number of seconds, got {max_diff!r}")
     est_t = np.asarray(est_t, dtype=np.float64)
     gt_t = np.asarray(gt_t, dtype=np.float64)
     lo = np.searchsorted(gt_t, est_t - max_diff, side="left")
@@ -558,7 +561,7 @@ class TrajectoryMetrics:
     est_xyz_aligned: np.ndarray
     gt_xyz: np.ndarray
 
-    _SCALARS = (
+    SCALAR_FIELDS: ClassVar[tuple[str, ...]] = (
         "ate_rmse", "ate_mean", "ate_median", "ate_max",
         "rpe_trans_rmse", "rpe_rot_rmse", "rpe_trans_rmse_per_s", "rpe_rot_rmse_per_s",
         "n_matched", "n_rpe_pairs", "n_rpe_pairs_per_s", "align", "scale",
@@ -567,7 +570,7 @@ class TrajectoryMetrics:
     def to_dict(self) -> dict[str, float | int | str | None]:
         """The scalar fields as JSON-safe Python values (floats finite or None)."""
         out: dict[str, float | int | str | None] = {}
-        for key in self._SCALARS:
+        for key in self.SCALAR_FIELDS:
             value = getattr(self, key)
             if isinstance(value, float) and not math.isfinite(value):
                 value = None
@@ -671,6 +674,11 @@ COLUMNS: dict[str, Column] = {
         Column("rpe_rot_rmse_per_s", "RPE rot RMSE per s (deg)", ".3f"),
         Column("n_matched", "matched poses", "d", None),
         Column("scale", "scale", ".4f", None),
+        # Run statistics that the experiment runner reports next to the metrics.
+        Column("fps", "speed (frames/s)", ".1f", "higher"),
+        Column("keyframes", "keyframes", "d", None),
+        Column("loop_closures", "loop closures", "d", None),
+        Column("lost_frames", "lost frames", "d", "lower"),
     )
 }
 DEFAULT_TABLE_COLUMNS = (

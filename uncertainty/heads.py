@@ -311,6 +311,29 @@ class GatedResidualHead(nn.Module):
         return MeanRefinement(m=X0 + gate.unsqueeze(-1) * delta, gate=gate, delta=delta)
 
 
+def gate_tv_sum(gate: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Sum of |gate_p - gate_q| over counted neighbour pairs, and the number of pairs.
+
+    The parts of ``gate_tv``, for pooling over several views. Shapes as in ``gate_tv``;
+    returns (scalar sum, scalar int64 count).
+    """
+    if gate.ndim != 3 or (valid is not None and valid.shape != gate.shape):
+        raise UncertaintyError(
+            f"gate_tv: gate must be (B, H, W) and valid the same shape, got "
+            f"{tuple(gate.shape)} and {None if valid is None else tuple(valid.shape)}"
+        )
+    dy = (gate[:, 1:, :] - gate[:, :-1, :]).abs()
+    dx = (gate[:, :, 1:] - gate[:, :, :-1]).abs()
+    if valid is None:
+        count = torch.tensor(dy.numel() + dx.numel(), device=gate.device)
+        return dy.sum() + dx.sum(), count
+    vy = valid[:, 1:, :] & valid[:, :-1, :]
+    vx = valid[:, :, 1:] & valid[:, :, :-1]
+    total = torch.where(vy, dy, torch.zeros_like(dy)).sum()
+    total = total + torch.where(vx, dx, torch.zeros_like(dx)).sum()
+    return total, vy.sum() + vx.sum()
+
+
 def gate_tv(gate: Tensor, valid: Tensor | None = None) -> Tensor:
     """Anisotropic total variation of a gate map, a weak smoothness prior (TRUST3R.md sec. 4).
 
@@ -325,21 +348,7 @@ def gate_tv(gate: Tensor, valid: Tensor | None = None) -> Tensor:
     Returns:
         Scalar tensor; 0 (with a graph) when no pair counts.
     """
-    if gate.ndim != 3 or (valid is not None and valid.shape != gate.shape):
-        raise UncertaintyError(
-            f"gate_tv: gate must be (B, H, W) and valid the same shape, got "
-            f"{tuple(gate.shape)} and {None if valid is None else tuple(valid.shape)}"
-        )
-    dy = (gate[:, 1:, :] - gate[:, :-1, :]).abs()
-    dx = (gate[:, :, 1:] - gate[:, :, :-1]).abs()
-    if valid is None:
-        total = dy.sum() + dx.sum()
-        count = dy.numel() + dx.numel()
-        return total / max(count, 1)
-    vy = valid[:, 1:, :] & valid[:, :-1, :]
-    vx = valid[:, :, 1:] & valid[:, :, :-1]
-    total = torch.where(vy, dy, 0.0).sum() + torch.where(vx, dx, 0.0).sum()
-    count = vy.sum() + vx.sum()
+    total, count = gate_tv_sum(gate, valid)
     return total / count.clamp_min(1)
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from uncertainty.errors import UncertaintyError
-from uncertainty.heads import GaussianOutput, gate_tv
+from uncertainty.heads import GaussianOutput, gate_tv_sum
 from uncertainty.torch_dist import (
     NIGParams,
     Variant,
@@ -102,10 +102,11 @@ class _PooledMean:
         self.count: Tensor | None = None
 
     def add(self, per_pixel: Tensor, valid: Tensor) -> None:
-        s = torch.where(valid, per_pixel, torch.zeros_like(per_pixel)).sum()
-        n = valid.sum()
-        self.total = s if self.total is None else self.total + s
-        self.count = n if self.count is None else self.count + n
+        self.add_sum(torch.where(valid, per_pixel, torch.zeros_like(per_pixel)).sum(), valid.sum())
+
+    def add_sum(self, total: Tensor, count: Tensor) -> None:
+        self.total = total if self.total is None else self.total + total
+        self.count = count if self.count is None else self.count + count
 
     def mean(self) -> Tensor:
         return self.total / self.count.clamp_min(1)
@@ -148,7 +149,8 @@ class NIWLossTerms:
         total: lambda_uq (nll + lambda_evi evidence) + lambda_gate_tv gate_tv.
         nll: mean Student-t NLL over valid pixels (log m^-3 per point).
         evidence: mean evidence regulariser L_evi over valid pixels.
-        gate_tv: mean gate TV over the views that have a gate (0 if off or none).
+        gate_tv: gate TV over neighbour pairs of valid pixels, pooled over the views that
+            have a gate (0 if off or none).
         n_valid: number of valid pixels over all views (int64).
     """
 
@@ -177,21 +179,22 @@ def niw_loss_terms(
     Returns:
         ``NIWLossTerms``; ``total`` is what to backpropagate.
     """
-    nll, evi = _PooledMean(), _PooledMean()
-    tvs: list[Tensor] = []
+    nll, evi, tv = _PooledMean(), _PooledMean(), _PooledMean()
     for p, x, v in _zip_views("niw_loss", pred, x_gt, valid):
         x = _clean_target("niw_loss", x, v, p.m)
         nll.add(niw_nll(x, p.m, p.kappa, p.nu, p.L), v)
         evi.add(niw_evidence_regulariser(x, p.m, p.kappa, p.nu, p.L, config.variant), v)
         gate = getattr(p, "gate", None)
         if config.lambda_gate_tv > 0 and gate is not None:
-            tvs.append(gate_tv(gate))
+            tv.add_sum(*gate_tv_sum(gate, v))
     nll_mean, evi_mean = nll.mean(), evi.mean()
-    tv = torch.stack(tvs).mean() if tvs else torch.zeros_like(nll_mean)
     total = config.lambda_uq * (nll_mean + config.lambda_evi * evi_mean)
-    if tvs:
-        total = total + config.lambda_gate_tv * tv
-    return NIWLossTerms(total=total, nll=nll_mean, evidence=evi_mean, gate_tv=tv,
+    if tv.total is None:
+        tv_mean = torch.zeros_like(nll_mean)
+    else:
+        tv_mean = tv.mean()
+        total = total + config.lambda_gate_tv * tv_mean
+    return NIWLossTerms(total=total, nll=nll_mean, evidence=evi_mean, gate_tv=tv_mean,
                         n_valid=nll.count)
 
 

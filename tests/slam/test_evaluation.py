@@ -446,7 +446,10 @@ def test_results_table_custom_and_unknown_columns():
     assert "**90.0**" in text and "| 80.0 |" in text
     with pytest.raises(EvaluationError, match="unknown column 'ate'.*ate_rmse"):
         results_table_markdown({"a": {}}, ["ate"])
-    numeric = set(TrajectoryMetrics._SCALARS) - {"align", "n_rpe_pairs", "n_rpe_pairs_per_s"}
+    assert "| **2** |" in results_table_markdown(
+        {"a": {"lost_frames": 2}, "b": {"lost_frames": 5}}, ["lost_frames"]
+    )
+    numeric = set(TrajectoryMetrics.SCALAR_FIELDS) - {"align", "n_rpe_pairs", "n_rpe_pairs_per_s"}
     assert numeric <= set(COLUMNS)
 
 

@@ -1,0 +1,416 @@
+"""Synthetic TUM-style RGB-D sequences: a procedural room, a hand-held path, a Kinect model.
+
+``generate_sequence`` writes a folder that ``datasets.tum.TumSequence`` reads unchanged::
+
+    OUT_DIR/
+      rgb/<t>.png         8-bit RGB (stored BGR, as cv2 writes), at the rgb time stamps
+      depth/<t>.png       16-bit Kinect-like depth, 5000 units per metre, 0 = missing
+      gt_depth/<t>.png    16-bit ground-truth depth (first surface, transparent ones
+                          included), 5000 per metre, same time stamps as depth/
+      masks/<t>.png       8-bit ``synthetic_scene.Material`` id of the first surface, per
+                          depth pixel (``GLASS`` marks transparent objects)
+      rgb.txt depth.txt gt_depth.txt masks.txt   TUM lists (3 comment lines, then
+                          ``timestamp filename``)
+      groundtruth.txt     ``t tx ty tz qx qy qz qw`` at 100 Hz, T_w_c, world z up
+      camera.yaml         fx fy cx cy width height dist depth_scale
+      synthetic.yaml      seed, configuration and the material legend
+
+Clocks: rgb frames at ``i / fps`` (plus +-0.5 ms jitter); depth on its own clock
+``depth_clock_offset_s`` later with +-``clock_jitter_s`` jitter; each image is rendered at
+the pose of its own time stamp, so rgb and depth of a pair are a few ms apart, as in TUM.
+
+Interrupted runs: the lists are appended only after a frame's images are on disk, and the
+pose file is complete before the first frame, so a partial folder is a readable prefix.
+
+CLI: ``python -m datasets.synthetic OUT_DIR --frames N --seed S [--width W --height H
+--fps F --no-sensor-noise --overwrite]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import math
+import os
+import shutil
+import sys
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from datasets import tum
+from datasets.camera import TUM_DEPTH_SCALE, CameraIntrinsics
+from datasets.errors import DatasetError, Trust3RError
+from datasets.sensor_model import KinectConfig, kinect_axial_sigma, simulate_kinect_depth
+from datasets.synthetic_scene import (
+    CameraTrajectory,
+    Material,
+    RenderConfig,
+    Room,
+    SceneConfig,
+    SceneRenderer,
+    TrajectoryConfig,
+    build_room,
+    make_trajectory,
+)
+
+logger = logging.getLogger(__name__)
+
+# TUM-like colour camera of a 640 x 480 Kinect (the ROS default of the TUM benchmark).
+BASE_CAMERA = CameraIntrinsics(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
+
+_LISTS = {  # list file -> (image folder, first header line)
+    "rgb.txt": ("rgb", "# color images"),
+    "depth.txt": ("depth", "# depth maps"),
+    "gt_depth.txt": ("gt_depth", "# ground-truth depth maps (first surface, 5000 per metre)"),
+    "masks.txt": ("masks", "# material masks (uint8 datasets.synthetic_scene.Material ids)"),
+}
+_OWNED_FILES = (*_LISTS, "groundtruth.txt", tum.CAMERA_FILE, "synthetic.yaml")
+_MAX_DEPTH_M = 65535 / TUM_DEPTH_SCALE  # 13.1 m, the largest 16-bit depth
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Everything that defines a synthetic sequence besides the seed and the frame count.
+
+    Attributes:
+        width, height: image size, pixels; intrinsics are ``BASE_CAMERA`` scaled to it.
+        fps: rgb frame rate, Hz.
+        start_time_s: time stamp of frame 0, seconds (TUM stamps are Unix times).
+        depth_clock_offset_s: depth clock minus rgb clock, seconds.
+        clock_jitter_s: half-width of the uniform jitter of depth stamps, seconds.
+        gt_rate_hz: rate of groundtruth.txt (TUM's motion capture runs at 100 Hz).
+        sensor_noise: False writes the ground-truth depth as the sensor depth.
+        png_compression: cv2 PNG compression level 0-9 (1: fast, files ~1.3x larger).
+        write_threads: background threads writing PNGs (0: write in the calling thread).
+        scene, trajectory, sensor, render: the parts' own configurations.
+    """
+
+    width: int = 640
+    height: int = 480
+    fps: float = 30.0
+    start_time_s: float = 1_700_000_000.0
+    depth_clock_offset_s: float = 0.004
+    clock_jitter_s: float = 0.002
+    gt_rate_hz: float = 100.0
+    sensor_noise: bool = True
+    png_compression: int = 1
+    write_threads: int = 2
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    sensor: KinectConfig = field(default_factory=KinectConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+
+    def __post_init__(self) -> None:
+        if self.width < 16 or self.height < 16:
+            raise DatasetError(f"SyntheticConfig: image must be at least 16x16, got "
+                               f"{self.width}x{self.height}")
+        if not 1.0 <= self.fps <= 120.0:
+            raise DatasetError(f"SyntheticConfig.fps must be in [1, 120], got {self.fps}")
+        # Stamps must stay ordered and pairs within TUM's 0.02 s association window.
+        if not 0.0 <= self.clock_jitter_s < 0.25 / self.fps:
+            raise DatasetError("SyntheticConfig.clock_jitter_s must be in [0, 0.25 / fps), got "
+                               f"{self.clock_jitter_s}")
+        if abs(self.depth_clock_offset_s) + self.clock_jitter_s + 0.0005 >= tum.MAX_DIFFERENCE:
+            raise DatasetError(
+                "SyntheticConfig: |depth_clock_offset_s| + clock_jitter_s must stay under the "
+                f"{tum.MAX_DIFFERENCE} s association window, got {self.depth_clock_offset_s} "
+                f"and {self.clock_jitter_s}")
+        if self.gt_rate_hz < 2.0 * self.fps and self.gt_rate_hz < 100.0:
+            raise DatasetError(f"SyntheticConfig.gt_rate_hz must be >= min(100, 2 fps), got "
+                               f"{self.gt_rate_hz}")
+        if not 0 <= self.png_compression <= 9 or self.write_threads < 0:
+            raise DatasetError("SyntheticConfig: png_compression must be 0-9 and write_threads "
+                               f">= 0, got {self.png_compression} and {self.write_threads}")
+
+    @property
+    def camera(self) -> CameraIntrinsics:
+        """Intrinsics of the rendered images (``BASE_CAMERA`` scaled, no distortion)."""
+        return BASE_CAMERA.scaled(self.width, self.height)
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """The deterministic part of a sequence: world, path and clocks (no images yet).
+
+    Attributes:
+        room: the drawn room.
+        trajectory: camera path; ``trajectory.poses(t - start_time_s)`` gives ``T_w_c``.
+        rgb_times, depth_times: (N,) float64 seconds, rounded to the 6 decimals written.
+        gt_times: (M,) float64 seconds of groundtruth.txt, covering both clocks.
+    """
+
+    config: SyntheticConfig
+    seed: int
+    room: Room
+    trajectory: CameraTrajectory
+    rgb_times: np.ndarray
+    depth_times: np.ndarray
+    gt_times: np.ndarray
+
+    def poses(self, times: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) float64 ``T_w_c`` at absolute times (N,) seconds."""
+        return self.trajectory.poses(np.asarray(times, np.float64) - self.config.start_time_s)
+
+
+# Independent random streams: changing how much one part draws never changes another.
+_STREAM_ROOM, _STREAM_PATH, _STREAM_CLOCK, _STREAM_NOISE_GRID, _STREAM_FRAME = range(5)
+
+
+def _rng(seed: int, stream: int, *extra: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), stream, *extra])
+
+
+def plan_sequence(*, frames: int, seed: int, config: SyntheticConfig | None = None
+                  ) -> SequencePlan:
+    """Draw the room, the camera path and the time stamps of a sequence (no rendering)."""
+    config = config or SyntheticConfig()
+    if isinstance(frames, bool) or int(frames) != frames or frames < 1:
+        raise DatasetError(f"frames must be a positive integer, got {frames!r}")
+    if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+        raise DatasetError(f"seed must be a non-negative integer, got {seed!r}")
+    frames, seed = int(frames), int(seed)
+    room = build_room(config.scene, _rng(seed, _STREAM_ROOM))
+    clock = _rng(seed, _STREAM_CLOCK)
+    i = np.arange(frames, dtype=np.float64)
+    rgb_rel = i / config.fps + clock.uniform(-0.0005, 0.0005, size=frames)
+    depth_rel = rgb_rel + config.depth_clock_offset_s + clock.uniform(
+        -config.clock_jitter_s, config.clock_jitter_s, size=frames)
+    t0 = config.start_time_s
+    rgb_times = np.round(t0 + rgb_rel, 6)
+    depth_times = np.round(t0 + depth_rel, 6)
+    first = min(rgb_times[0], depth_times[0]) - 0.05
+    last = max(rgb_times[-1], depth_times[-1]) + 0.05
+    k0, k1 = math.floor(first * config.gt_rate_hz), math.ceil(last * config.gt_rate_hz)
+    gt_times = np.round(np.arange(k0, k1 + 1) / config.gt_rate_hz, 6)
+    duration = max(rgb_rel[-1], depth_rel[-1])
+    trajectory = make_trajectory(room, config.trajectory, _rng(seed, _STREAM_PATH),
+                                 duration_s=float(duration))
+    return SequencePlan(config, seed, room, trajectory, rgb_times, depth_times, gt_times)
+
+
+def _depth_png(depth_m: np.ndarray) -> np.ndarray:
+    """float32 metres (0 / inf / NaN = none) -> uint16 at 5000 units per metre."""
+    ok = np.isfinite(depth_m) & (depth_m > 0.0) & (depth_m <= _MAX_DEPTH_M)
+    return np.where(ok, np.rint(depth_m * TUM_DEPTH_SCALE), 0).astype(np.uint16)
+
+
+def _write_png(path: Path, image: np.ndarray, compression: int) -> None:
+    """Write a PNG under a temporary name, then rename: a file exists only when complete."""
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+        raise DatasetError(f"cannot write image {path}")
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _prepare_folder(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DatasetError(f"output path exists and is not a folder: {out_dir}")
+    existing = [name for name in _OWNED_FILES if (out_dir / name).exists()]
+    if existing and not overwrite:
+        raise DatasetError(
+            f"{out_dir} already holds a sequence ({', '.join(existing)}); pass overwrite=True "
+            "(CLI: --overwrite) to replace it")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in existing:
+        (out_dir / name).unlink()
+    for folder, _ in _LISTS.values():
+        if (out_dir / folder).is_dir():
+            shutil.rmtree(out_dir / folder)
+        (out_dir / folder).mkdir()
+
+
+def _metadata(plan: SequencePlan, frames: int) -> dict:
+    return {
+        "generator": "datasets.synthetic",
+        "seed": plan.seed,
+        "frames": frames,
+        "world_frame": "metres, z up, floor at z = 0; room spans [0, Lx] x [0, Ly] x [0, Lz]",
+        "room_size_m": [float(x) for x in plan.room.size],
+        "loop_closes_at_s": plan.trajectory.lap_time_s,
+        "materials": {m.name: int(m) for m in Material},
+        "config": dataclasses.asdict(plan.config),
+    }
+
+
+def generate_sequence(
+    out_dir: str | Path,
+    *,
+    frames: int,
+    seed: int,
+    config: SyntheticConfig | None = None,
+    progress: Callable[[int], object] | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Render and write a synthetic TUM RGB-D sequence (layout in the module docstring).
+
+    Deterministic: the same ``frames``, ``seed`` and ``config`` give byte-identical files.
+
+    Args:
+        out_dir: folder to write (created; must not hold a sequence unless ``overwrite``).
+        frames: number of rgb/depth pairs.
+        seed: seed of the room, path, clocks and noise.
+        config: everything else (``SyntheticConfig()`` by default).
+        progress: called with 1 after each frame is written (e.g. ``tqdm.update``).
+        overwrite: replace the files and image folders of an existing sequence.
+
+    Returns:
+        ``out_dir`` as a Path.
+
+    Raises:
+        DatasetError: invalid arguments, an existing sequence, or a failed write.
+    """
+    config = config or SyntheticConfig()
+    plan = plan_sequence(frames=frames, seed=seed, config=config)
+    out_dir = Path(out_dir)
+    _prepare_folder(out_dir, overwrite)
+    camera = config.camera
+    K = camera.K
+    _atomic_text(out_dir / tum.CAMERA_FILE, yaml.safe_dump(camera.to_dict(), sort_keys=False))
+    _atomic_text(out_dir / "synthetic.yaml", yaml.safe_dump(_metadata(plan, frames),
+                                                            sort_keys=False))
+    tum.write_trajectory(out_dir / "groundtruth.txt", plan.gt_times, plan.poses(plan.gt_times))
+    renderer = SceneRenderer(plan.room, noise_seed=int(_rng(seed, _STREAM_NOISE_GRID).integers(
+        2**31)), config=config.render)
+    rgb_poses, depth_poses = plan.poses(plan.rgb_times), plan.poses(plan.depth_times)
+    pixel_scale = config.width / BASE_CAMERA.width
+
+    lists = {}
+    for name, (_, header) in _LISTS.items():
+        f = open(out_dir / name, "w", encoding="utf-8")  # closed in the finally below
+        f.write(f"{header}\n# file: 'synthetic seed={seed}'\n# timestamp filename\n")
+        f.flush()
+        lists[name] = f
+    pool = ThreadPoolExecutor(config.write_threads) if config.write_threads else None
+    pending: list[tuple[list[Future], dict[str, str]]] = []
+
+    def write(path: Path, image: np.ndarray) -> Future:
+        if pool is not None:
+            return pool.submit(_write_png, path, image, config.png_compression)
+        done: Future = Future()
+        _write_png(path, image, config.png_compression)
+        done.set_result(None)
+        return done
+
+    def drain(block: bool) -> None:
+        while pending and (block or all(f.done() for f in pending[0][0])):
+            futures, lines = pending.pop(0)
+            for f in futures:
+                f.result()  # re-raises a failed write before its lines are listed
+            for name, line in lines.items():
+                lists[name].write(line)
+                lists[name].flush()
+            if progress is not None:
+                progress(1)
+
+    try:
+        for i in range(frames):
+            frame_rng = _rng(seed, _STREAM_FRAME, i)
+            rgb_rng, sensor_rng = frame_rng.spawn(2)
+            rgb = renderer.render_rgb(rgb_poses[i], K, config.width, config.height, rgb_rng)
+            view = renderer.render_depth(depth_poses[i], K, config.width, config.height,
+                                         baseline_m=config.sensor.baseline_m)
+            gt_depth = view.surfaces.depth
+            if config.sensor_noise:
+                depth = simulate_kinect_depth(view.surfaces, config=config.sensor,
+                                              rng=sensor_rng, pixel_scale=pixel_scale)
+            else:
+                depth = gt_depth
+            t_rgb, t_depth = f"{plan.rgb_times[i]:.6f}", f"{plan.depth_times[i]:.6f}"
+            futures = [
+                write(out_dir / "rgb" / f"{t_rgb}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)),
+                write(out_dir / "depth" / f"{t_depth}.png", _depth_png(depth)),
+                write(out_dir / "gt_depth" / f"{t_depth}.png", _depth_png(gt_depth)),
+                write(out_dir / "masks" / f"{t_depth}.png", view.material),
+            ]
+            lines = {
+                "rgb.txt": f"{t_rgb} rgb/{t_rgb}.png\n",
+                "depth.txt": f"{t_depth} depth/{t_depth}.png\n",
+                "gt_depth.txt": f"{t_depth} gt_depth/{t_depth}.png\n",
+                "masks.txt": f"{t_depth} masks/{t_depth}.png\n",
+            }
+            pending.append((futures, lines))
+            drain(block=False)
+        drain(block=True)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+        # After an interruption, list the frames whose images did reach the disk.
+        while pending and all(f.done() and not f.cancelled() and f.exception() is None
+                              for f in pending[0][0]):
+            drain_one = pending[:1]
+            pending[:1] = []
+            for name, line in drain_one[0][1].items():
+                lists[name].write(line)
+        for f in lists.values():
+            f.close()
+    logger.info("wrote %d frames of seed %d to %s (room %.1f x %.1f x %.1f m)", frames, seed,
+                out_dir, *plan.room.size)
+    return out_dir
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="python -m datasets.synthetic",
+        description="Render a synthetic TUM RGB-D sequence (procedural room, Kinect model).")
+    parser.add_argument("out_dir", type=Path, help="output sequence folder")
+    parser.add_argument("--frames", type=int, required=True, help="number of rgb/depth pairs")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--width", type=int, default=640, help="image width, px")
+    parser.add_argument("--height", type=int, default=480, help="image height, px")
+    parser.add_argument("--fps", type=float, default=30.0, help="rgb frame rate, Hz")
+    parser.add_argument("--no-sensor-noise", action="store_true",
+                        help="write ground-truth depth as the sensor depth")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing sequence in OUT_DIR")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from tqdm import tqdm
+
+    try:
+        config = SyntheticConfig(width=args.width, height=args.height, fps=args.fps,
+                                 sensor_noise=not args.no_sensor_noise)
+        with tqdm(total=args.frames, unit="frame", desc="synthetic") as bar:
+            out = generate_sequence(args.out_dir, frames=args.frames, seed=args.seed,
+                                    config=config, progress=bar.update,
+                                    overwrite=args.overwrite)
+    except Trust3RError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(out)
+    return 0
+
+
+__all__ = [
+    "BASE_CAMERA",
+    "SequencePlan",
+    "SyntheticConfig",
+    "generate_sequence",
+    "kinect_axial_sigma",
+    "main",
+    "plan_sequence",
+]
+
+if __name__ == "__main__":
+    sys.exit(main())
