@@ -114,11 +114,17 @@ class RgbdOdometryConfig(_Common):
 
     iterations: tuple[int, ...] = (20, 10, 5)  # Gauss-Newton steps per pyramid level, coarse first
     depth_diff_max: float = 0.03  # m; larger depth disagreement rejects a correspondence
+    min_overlap: float = 0.2  # fraction of pixels with a correspondence at the result; below:
+    # failure (Open3D reports success with the initial guess when there is none at all)
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_int_tuple(self, "iterations")
         _check_positive(self, ("depth_diff_max",))
+        if not 0.0 <= self.min_overlap <= 1.0:
+            raise BenchmarkError(
+                f"RgbdOdometryConfig.min_overlap must be in [0, 1], got {self.min_overlap}"
+            )
 
 
 @dataclass(frozen=True)
@@ -315,10 +321,18 @@ class _RgbdPeer:
         return rgbd_image(frame, depth_min=c.depth_min, depth_max=c.depth_max, intensity=True)
 
     def register(self, source, target, init: np.ndarray) -> tuple[bool, np.ndarray]:
-        ok, T, _info = _odo.compute_rgbd_odometry(
+        ok, T, info = _odo.compute_rgbd_odometry(
             source, target, self.intrinsic, np.asarray(init, dtype=np.float64),
             self.jacobian, self.option,
         )  # fmt: skip
+        # Open3D says success and returns ``init`` when no pixel corresponds (e.g. a frame
+        # without depth). Its information matrix sums [-[x]_x | I]^T [-[x]_x | I] over the
+        # correspondences of the final transform, so info[5, 5] counts them.
+        n_pixels = self.intrinsic.width * self.intrinsic.height
+        overlap = float(np.asarray(info)[5, 5]) / n_pixels
+        if ok and overlap < self.config.min_overlap:
+            logger.debug("RGB-D odometry: overlap %.3f < %.3f", overlap, self.config.min_overlap)
+            ok = False
         return bool(ok), np.asarray(T, dtype=np.float64)
 
 

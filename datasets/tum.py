@@ -220,10 +220,15 @@ def _quat_to_matrix(t_xyz: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
     return T
 
 
-def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+def read_trajectory(
+    path: str | Path, *, duplicates: str = "error"
+) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory: ``t tx ty tz qx qy qz qw`` per line (spaces, tabs or commas).
 
     Quaternions are normalised on reading; one with norm < 1e-6 is an error.
+    ``duplicates="keep_last"`` accepts repeated time stamps and keeps the last pose of each,
+    as TUM's evaluation tools do (some official ground-truth files, e.g. fr2_desk, repeat a
+    few stamps); time stamps must still be non-decreasing. The default rejects them.
 
     Returns:
         timestamps: (N,) float64 seconds, strictly increasing.
@@ -255,6 +260,18 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         rows.append(row)
         line_nos.append(line_no)
     data = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
+    if duplicates == "keep_last" and len(data) > 1:
+        t = data[:, 0]
+        repeated = np.nonzero(t[1:] == t[:-1])[0]
+        if repeated.size:
+            logger.warning("%s: %d repeated time stamps; keeping the last pose of each",
+                        path, repeated.size)
+            keep = np.ones(len(t), dtype=bool)
+            keep[repeated] = False
+            data = data[keep]
+            line_nos = [n for n, k in zip(line_nos, keep) if k]
+    elif duplicates != "error":
+        raise DatasetError(f"duplicates must be 'error' or 'keep_last', got {duplicates!r}")
     _check_increasing(path, data[:, 0].tolist(), line_nos)
     q = data[:, 4:] / np.abs(data[:, 4:]).max(axis=1, keepdims=True, initial=0.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -575,7 +592,7 @@ class TumSequence:
         self._T_w_c = None
         gt_file = self.path / "groundtruth.txt"
         if gt_file.is_file():
-            gt_t, gt_T = read_trajectory(gt_file)
+            gt_t, gt_T = read_trajectory(gt_file, duplicates="keep_last")
             if gt_t.size == 0:
                 logger.warning("%s has no poses; frames get no ground truth", gt_file)
             else:

@@ -146,7 +146,7 @@ def _plots(out_dir: Path, gt, runs: dict[str, SchemeRun], results, plotting) -> 
         if tm is None:
             continue
         estimates[name] = np.asarray(tm.est_xyz_aligned)
-        times[name] = np.asarray(tm.timestamps) - float(tm.timestamps[0])
+        times[name] = np.asarray(tm.t_matched) - float(tm.t_matched[0])
         errors[name] = np.asarray(tm.ate_errors)
         gt_xyz = np.asarray(tm.gt_xyz)
     plotting.plot_trajectories(out_dir / "trajectories.png", gt_xyz, estimates,

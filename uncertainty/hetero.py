@@ -66,7 +66,7 @@ def gaussian_logpdf(
         if np.any(bad):
             raise UncertaintyError(
                 f"hetero var: must be finite and > 0; {int(np.count_nonzero(bad))} of "
-                f"{bad.size} entries violate it, first: {var[bad][0]!r}"
+                f"{bad.size} entries violate it, first: {float(var[bad][0])!r}"
             )
         log_v = np.log(var)
         inv_v = 1.0 / var

@@ -75,7 +75,7 @@ def validate(gamma, v, alpha, beta) -> None:
             idx = tuple(int(i) for i in np.argwhere(bad)[0]) if arr.ndim else ()
             raise UncertaintyError(
                 f"NIG {name}: must be finite and {text}; {int(np.count_nonzero(bad))} of "
-                f"{arr.size} entries violate it, first at index {idx}: {arr[idx]!r}"
+                f"{arr.size} entries violate it, first at index {idx}: {float(arr[idx])!r}"
             )
 
 

@@ -181,7 +181,7 @@ def _first_bad(field: str, rule: str, bad: np.ndarray, values: np.ndarray) -> No
     count = int(np.count_nonzero(bad))
     raise UncertaintyError(
         f"NIW {field}: {rule}; {count} of {bad.size} entries violate it, "
-        f"first at index {idx}: {values[idx]!r}"
+        f"first at index {idx}: {float(values[idx])!r}"
     )
 
 

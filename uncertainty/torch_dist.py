@@ -304,6 +304,9 @@ def niw_evidence_regulariser(
     return err * (kappa + nu)
 
 
+_NIW_FIELDS: tuple[str, ...] = ("aleatoric", "epistemic", "total", "predictive")
+
+
 def _trace(cov: Tensor) -> Tensor:
     return torch.diagonal(cov, dim1=-2, dim2=-1).sum(dim=-1)
 
@@ -336,6 +339,12 @@ class NIWDecomposition:
         if name not in READOUTS:
             raise UnknownNameError("NIW readout", name, READOUTS)
         return _trace(getattr(self, name))
+
+    def __getitem__(self, name: str) -> Tensor:
+        """``d[name]`` for name in aleatoric, epistemic, total, predictive (as in numpy)."""
+        if name not in _NIW_FIELDS:
+            raise UnknownNameError("NIW decomposition field", name, _NIW_FIELDS)
+        return getattr(self, name)
 
 
 def niw_decompose(
@@ -448,6 +457,11 @@ class NIGDecomposition:
     aleatoric: Tensor
     epistemic: Tensor
     total: Tensor
+
+    def __getitem__(self, name: str) -> Tensor:
+        if name not in READOUTS:
+            raise UnknownNameError("NIG decomposition field", name, READOUTS)
+        return getattr(self, name)
 
 
 def nig_decompose(v: Tensor, alpha: Tensor, beta: Tensor) -> NIGDecomposition:

@@ -3,6 +3,7 @@ handling, timing fields, the CLI, and sane accuracy on real fr1_rpy frames."""
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -25,15 +26,15 @@ from benchmarks.peers import (
     run_peer,
 )
 from datasets.frame import Frame
-from slam.geometry import pose_distance, se3_exp, se3_inv
+from slam.geometry import pose_distance, se3_exp, se3_inv, transform, unproject
 
 # ------------------------------------------------------------------ synthetic scene
 
 W, H = 320, 240
 K = np.array([[260.0, 0.0, 159.3], [0.0, 259.0, 119.7], [0.0, 0.0, 1.0]])
 # Inside of an axis-aligned room, world metres: x in [-0.7, 0.7], y (down) in [-0.5, 0.5],
-# z in [-0.6, 1.6] (desk-scale depths, 0.8-1.6 m). The camera looks at the far wall, the floor, the ceiling and both side
-# walls: five planes whose normals span R^3, so point-to-plane ICP is well posed.
+# z in [-0.6, 1.6] (desk-scale depths, 0.8-1.5 m). The camera sees the far wall, floor,
+# ceiling and both side walls: normals that span R^3, so point-to-plane ICP is well posed.
 ROOM_MIN = np.array([-0.7, -0.5, -0.6])
 ROOM_MAX = np.array([0.7, 0.5, 1.6])
 # Solid texture: smooth sinusoids of the world point (wavelengths 0.17-0.6 m), so every view
@@ -90,8 +91,8 @@ for step in (
 ):
     T_W_C.append(T_W_C[-1] @ step)
 
-TOL_T = 0.005  # m
-TOL_R = math.radians(0.5)
+TOL_T = 0.002  # m
+TOL_R = math.radians(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +116,11 @@ def _assert_close(T_est: np.ndarray, T_ref: np.ndarray, tol_t=TOL_T, tol_r=TOL_R
 # --------------------------------------------------------------------- conventions
 
 
-PAIR_FUNCTIONS = {"rgbd_odometry": rgbd_odometry, "icp": icp_point_to_plane, "colored_icp": colored_icp}
+PAIR_FUNCTIONS = {
+    "rgbd_odometry": rgbd_odometry,
+    "icp": icp_point_to_plane,
+    "colored_icp": colored_icp,
+}
 
 
 @pytest.mark.parametrize("name", sorted(PAIR_FUNCTIONS))
@@ -131,8 +136,6 @@ def test_pair_registration_returns_T_target_source(room_frames, name):
     assert pose_distance(se3_inv(T_a_b), T)[0] > 10 * TOL_T
     # Geometric meaning: b's points, mapped by T, lie on a's surfaces (depth of a at the
     # projected pixel equals the mapped point's z).
-    from slam.geometry import transform, unproject
-
     x_b = unproject(b.depth, K)[::7, ::7].reshape(-1, 3)
     x_a = transform(T, x_b)
     uv = x_a @ K.T
@@ -269,14 +272,16 @@ def test_cli_writes_trajectory_and_prints_metrics(rpy_dir, tmp_path, capsys):
     from datasets.tum import read_trajectory
 
     out = tmp_path / "traj.txt"
-    argv = [str(rpy_dir), "--peer", "o3d_rgbd_hybrid", "--out", str(out),
-            "--max-frames", "6", "--resolution", "160x120", "--json", str(tmp_path / "r.json")]  # fmt: skip
+    report = tmp_path / "r.json"
+    argv = [str(rpy_dir), "--peer", "o3d_rgbd_hybrid", "--out", str(out), "--max-frames", "6",
+            "--resolution", "160x120", "--json", str(report)]  # fmt: skip
     assert main(argv) == 0
     t, T = read_trajectory(out)
     assert t.shape == (6,) and T.shape == (6, 4, 4)
     printed = capsys.readouterr().out
     assert "ATE RMSE" in printed and "160x120" in printed
-    assert (tmp_path / "r.json").is_file()
+    summary = json.loads(report.read_text())
+    assert summary["n_frames"] == 6 and summary["metrics"]["ate_rmse"] < 0.05
 
 
 def test_cli_reports_project_errors_in_one_line(tmp_path, capsys):

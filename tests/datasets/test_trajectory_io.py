@@ -165,3 +165,16 @@ def test_trajectory_writer_is_valid_at_all_times(tmp_path):
     with pytest.raises(DatasetError, match="closed"):
         writer.append(t[5], T[5])
     assert read_trajectory(path)[0].shape == (5,)
+
+
+def test_repeated_stamps_keep_last_like_tum_tools(tmp_path):
+    from datasets.errors import TimestampError
+    from datasets.tum import read_trajectory
+
+    path = tmp_path / "gt.txt"
+    path.write_text("1.0 0 0 0 0 0 0 1\n2.0 1 0 0 0 0 0 1\n2.0 5 0 0 0 0 0 1\n3.0 2 0 0 0 0 0 1\n")
+    with pytest.raises(TimestampError, match="line 3"):
+        read_trajectory(path)
+    t, T = read_trajectory(path, duplicates="keep_last")
+    assert t.tolist() == [1.0, 2.0, 3.0]
+    assert T[1, 0, 3] == 5.0  # the last of the repeated stamp

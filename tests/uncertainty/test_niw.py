@@ -49,8 +49,8 @@ def test_params_from_raw_constraints_hold_for_extreme_raw(dtype, value):
     assert np.all(np.isfinite(nu)) and np.all(nu > 4.0)
     niw.validate(kappa, nu, L)  # lower triangular, positive diagonal, finite
     d = niw.decompose(kappa, nu, L)
-    for name in d:
-        assert np.all(np.isfinite(d[name])) or value >= 1e4  # Psi ~ value^2 may overflow
+    for name in d:  # Psi ~ value^2 = 1e60 at most: still finite in float64
+        assert np.all(np.isfinite(d[name]))
 
 
 def test_params_from_raw_rejects_wrong_channel_count():
@@ -68,7 +68,8 @@ def _valid_triplet(n=5):
 @pytest.mark.parametrize(
     "field, index, value, pattern",
     [
-        ("kappa", (2,), 0.0, r"kappa: must be > 0; 1 of 5 entries violate it, first at index \(2,\)"),
+        ("kappa", (2,), 0.0,
+         r"kappa: must be > 0; 1 of 5 entries violate it, first at index \(2,\): 0.0"),
         ("kappa", (1,), -3.0, "kappa: must be > 0"),
         ("nu", (0,), 4.0, "nu: must be > d . 1 = 4"),
         ("nu", (3,), np.nan, "nu: must be finite"),
@@ -127,7 +128,7 @@ def _scipy_logpdf(x, m, kappa, nu, L):
 def test_student_t_logpdf_matches_scipy_multivariate_t():
     rng = np.random.default_rng(2)
     n = 40
-    kappa, nu, L = _random_params(rng, n, spread=2.0)
+    kappa, nu, L = _random_params(rng, n, spread=1.0)
     m = rng.normal(size=(n, 3))
     x = m + rng.normal(scale=2.0, size=(n, 3))
     np.testing.assert_allclose(
@@ -138,17 +139,20 @@ def test_student_t_logpdf_matches_scipy_multivariate_t():
 
 
 def test_student_t_logpdf_float32_edge_ranges_match_scipy():
-    """kappa at its floor 1e-6, nu just above 4 (nu_t ~ 2), a badly conditioned Psi."""
+    """kappa at its floor 1e-6, nu just above 4 (nu_t ~ 2), mm-scale and anisotropic Psi.
+
+    (scipy refuses cond(Sigma_t) beyond ~1e9; worse conditioning is tested against mpmath.)
+    """
     rng = np.random.default_rng(3)
     kappa = np.array([1e-6, 1e-6, 1e3, 0.5, 2e-6], dtype=np.float32)
     nu = np.array([4.000001, 4.5, 4.000001, 300.0, 4.01], dtype=np.float32)
     L = np.zeros((5, 3, 3), dtype=np.float32)
-    L[:, 0, 0] = [1e-3, 1e-2, 2.0, 1e-3, 1e-4]
-    L[:, 1, 1] = [1.0, 1e-3, 1e-3, 1.0, 5e-3]
-    L[:, 2, 2] = [5e-3, 3.0, 1.0, 1e-2, 1.0]
-    L[:, 1, 0] = [0.8, -0.5, 1.0, 0.2, 0.0]
-    L[:, 2, 0] = [0.3, 0.2, -1.0, 0.0, 0.1]
-    L[:, 2, 1] = [-0.2, 0.9, 0.5, 0.3, -0.1]
+    L[:, 0, 0] = [1e-2, 1e-2, 2.0, 1e-3, 1e-3]
+    L[:, 1, 1] = [1.0, 5e-2, 1e-2, 2e-3, 5e-3]
+    L[:, 2, 2] = [5e-2, 3.0, 1.0, 1e-3, 1.0]
+    L[:, 1, 0] = [0.8, -0.5, 1.0, 1e-3, 0.0]
+    L[:, 2, 0] = [0.3, 0.2, -1.0, 0.0, 1e-3]
+    L[:, 2, 1] = [-0.2, 0.9, 0.5, 1e-3, -0.1]
     m = rng.normal(size=(5, 3)).astype(np.float32)
     x = (m + rng.normal(scale=0.3, size=(5, 3))).astype(np.float32)
     got = niw.student_t_logpdf(x, m, kappa, nu, L)
@@ -156,6 +160,27 @@ def test_student_t_logpdf_float32_edge_ranges_match_scipy():
     k64, n64, L64 = (a.astype(np.float64) for a in (kappa, nu, L))
     ref = _scipy_logpdf(x.astype(np.float64), m.astype(np.float64), k64, n64, L64)
     np.testing.assert_allclose(got, ref, rtol=1e-7)
+
+
+def test_student_t_logpdf_ill_conditioned_matches_40_digit_reference():
+    """cond(Sigma_t) up to ~1e9, where scipy's eigen-based density already loses ~1e-8."""
+    mp = pytest.importorskip("mpmath")
+    mp.mp.dps = 40
+    rng = np.random.default_rng(2)
+    kappa, nu, L = _random_params(rng, 40, spread=2.0)
+    m = rng.normal(size=(40, 3))
+    x = m + rng.normal(scale=2.0, size=(40, 3))
+    got = niw.student_t_logpdf(x, m, kappa, nu, L)
+    nu_t, Sigma_t, _ = niw.predictive(kappa, nu, L)
+    assert np.max(np.linalg.cond(Sigma_t)) > 1e8
+    for i in range(40):
+        S = mp.matrix(Sigma_t[i].tolist())
+        r = mp.matrix((x[i] - m[i]).tolist())
+        delta = (r.T * mp.inverse(S) * r)[0]
+        t = mp.mpf(float(nu_t[i]))
+        ref = (mp.loggamma((t + 3) / 2) - mp.loggamma(t / 2) - mp.mpf(1.5) * mp.log(t * mp.pi)
+               - mp.log(mp.det(S)) / 2 - (t + 3) / 2 * mp.log(1 + delta / t))
+        assert abs(got[i] - float(ref)) <= 1e-9 * abs(float(ref)), (i, got[i], ref)
 
 
 def test_student_t_logpdf_is_finite_at_network_extremes():

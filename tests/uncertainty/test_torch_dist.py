@@ -161,7 +161,7 @@ def test_niw_decomposition_variants_match_numpy_twin():
         dec = td.niw_decompose(p.kappa, p.nu, p.L, variant)
         ref = niw.decompose(p.kappa.numpy(), p.nu.numpy(), p.L.numpy(), variant)
         for name in ("aleatoric", "epistemic", "total", "predictive"):
-            np.testing.assert_allclose(getattr(dec, name).numpy(), ref[name], rtol=1e-10,
+            np.testing.assert_allclose(dec[name].numpy(), ref[name], rtol=1e-10,
                                        atol=1e-14, err_msg=f"{variant} {name}")
         for name in td.READOUTS:
             np.testing.assert_allclose(dec.readout(name).numpy(), ref.readout(name), rtol=1e-10)
@@ -186,6 +186,8 @@ def test_unknown_names_raise_and_list_valid_ones():
         td.niw_evidence_regulariser(x, x, p.kappa, p.nu, p.L, "sqrt")
     with pytest.raises(UnknownNameError, match="aleatoric, epistemic, total"):
         td.niw_decompose(p.kappa, p.nu, p.L).readout("predictive_trace")
+    with pytest.raises(UnknownNameError, match="predictive"):
+        td.niw_decompose(p.kappa, p.nu, p.L)["sigma"]
 
 
 # --------------------------------------------------------------------------- regulariser
