@@ -49,7 +49,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import open3d as o3d
@@ -473,21 +473,54 @@ def _check_frame(frame: Frame, size: tuple[int, int] | None, position: int) -> t
     return depth.shape
 
 
-def _track(
+def _always(_T: np.ndarray) -> bool:
+    return True
+
+
+class Registration(Protocol):
+    """A pairwise registration method that ``track`` drives."""
+
+    def prepare(self, frame: Frame) -> Any:
+        """Per-frame data (an RGBD image, a cloud pyramid), computed once per frame."""
+
+    def register(self, source: Any, target: Any, init: np.ndarray) -> tuple[bool, np.ndarray]:
+        """(success, (4, 4) ``T_target_source``) from prepared data and an initial guess
+        of the same transform."""
+
+
+def track(
     frames: Iterable[Frame],
     *,
-    peer: str,
-    make_peer: Callable[[Any], Any],
-    common: _Common,
-    new_keyframe: Callable[[np.ndarray], bool],
+    make_registration: Callable[[o3d.camera.PinholeCameraIntrinsic], Registration],
+    new_keyframe: Callable[[np.ndarray], bool] | None = None,
+    max_step_translation: float = _Common.max_step_translation,
+    max_step_rotation_deg: float = _Common.max_step_rotation_deg,
+    name: str = "track",
 ) -> PeerTrajectory:
-    """Register every frame against a reference and chain ``T_w_k = T_w_r @ T_r_k``.
+    """The tracking loop every peer shares.
 
-    ``make_peer(intrinsic)`` builds the object with ``prepare``/``register``;
-    ``new_keyframe(T_r_k)`` says whether a tracked frame replaces its reference.
+    Frame k (source) is registered against the reference r (target) with the initial
+    guess ``inv(T_w_r) T_w_{k-1} T_{k-2}_{k-1}`` (constant velocity); the result
+    ``T_r_k`` chains as ``T_w_k = T_w_r @ T_r_k`` (world = first camera). A tracked frame
+    replaces the reference when ``new_keyframe(T_r_k)`` is true (default: always, i.e.
+    frame to frame). When registration fails and a later frame than r has tracked, that
+    frame becomes the reference and the registration is tried once more; if it fails
+    again (or the step from ``T_w_{k-1}`` exceeds the limits), the constant-velocity
+    guess is the pose and the failure is counted.
+
+    Args:
+        frames: iterable of ``Frame`` of one size, consumed once.
+        make_registration: called once with the first frame's intrinsics.
+        new_keyframe: (4, 4) ``T_r_k`` -> bool.
+        max_step_translation: m; max_step_rotation_deg: deg; larger steps are failures.
+        name: used in log and error messages.
+
+    Raises:
+        BenchmarkError: no frames, or frames of different shapes.
     """
-    max_t = common.max_step_translation
-    max_r = math.radians(common.max_step_rotation_deg)
+    new_keyframe = new_keyframe or _always
+    max_t = float(max_step_translation)
+    max_r = math.radians(max_step_rotation_deg)
     times: list[float] = []
     poses: list[np.ndarray] = []
     keyframes: list[int] = []
@@ -505,7 +538,7 @@ def _track(
         T_w_k = _project_rigid(ref.T_w_c @ T_r_k)
         dt, dr = pose_distance(T_w_prev, T_w_k)
         if dt > max_t or dr > max_r:
-            logger.debug("%s: step %.3f m / %.1f deg rejected", peer, dt, math.degrees(dr))
+            logger.debug("%s: step %.3f m / %.1f deg rejected", name, dt, math.degrees(dr))
             return None
         return T_w_k
 
@@ -513,7 +546,7 @@ def _track(
         for position, frame in enumerate(frames):
             size = _check_frame(frame, size, position)
             if impl is None:
-                impl = make_peer(pinhole_intrinsic(frame.K, size[1], size[0]))
+                impl = make_registration(pinhole_intrinsic(frame.K, size[1], size[0]))
             data = impl.prepare(frame)
             if ref is None:
                 T_w_k = np.eye(4)
@@ -530,7 +563,7 @@ def _track(
                 if T_w_k is None:
                     failures += 1
                     T_w_k = T_w_guess
-                    logger.debug("%s: frame %d failed; constant velocity", peer, position)
+                    logger.debug("%s: frame %d failed; constant velocity", name, position)
                 else:
                     last = _Reference(position, data, T_w_k)
                     if new_keyframe(se3_inv(ref.T_w_c) @ T_w_k):
@@ -541,9 +574,9 @@ def _track(
             poses.append(T_w_k)
             T_w_prev = T_w_k
     if not poses:
-        raise BenchmarkError(f"{peer}: no frames to track")
+        raise BenchmarkError(f"{name}: no frames to track")
     if failures:
-        logger.info("%s: %d of %d frames failed to register", peer, failures, len(poses))
+        logger.info("%s: %d of %d frames failed to register", name, failures, len(poses))
     return PeerTrajectory(
         timestamps=np.asarray(times, dtype=np.float64),
         T_w_c=np.stack(poses),
@@ -552,20 +585,20 @@ def _track(
     )
 
 
-def _always(_T: np.ndarray) -> bool:
-    return True
-
-
 def o3d_rgbd_hybrid(
     frames: Iterable[Frame], *, config: RgbdOdometryConfig | None = None, **opts
 ) -> PeerTrajectory:
     """Frame-to-frame Open3D hybrid RGB-D odometry; ``opts`` are ``RgbdOdometryConfig``
     fields."""
     cfg = _make_config(RgbdOdometryConfig, "o3d_rgbd_hybrid", config, opts)
-    return _track(
-        frames, peer="o3d_rgbd_hybrid", make_peer=lambda K: _RgbdPeer(cfg, K), common=cfg,
+    return track(
+        frames,
+        make_registration=lambda intrinsic: _RgbdPeer(cfg, intrinsic),
         new_keyframe=_always,
-    )  # fmt: skip
+        max_step_translation=cfg.max_step_translation,
+        max_step_rotation_deg=cfg.max_step_rotation_deg,
+        name="o3d_rgbd_hybrid",
+    )
 
 
 def o3d_rgbd_hybrid_kf(
@@ -583,10 +616,14 @@ def o3d_rgbd_hybrid_kf(
         dt, dr = pose_distance(np.eye(4), T_kf_k)
         return dt > max_t or dr > max_r
 
-    return _track(
-        frames, peer="o3d_rgbd_hybrid_kf", make_peer=lambda K: _RgbdPeer(cfg, K), common=cfg,
+    return track(
+        frames,
+        make_registration=lambda intrinsic: _RgbdPeer(cfg, intrinsic),
         new_keyframe=new_keyframe,
-    )  # fmt: skip
+        max_step_translation=cfg.max_step_translation,
+        max_step_rotation_deg=cfg.max_step_rotation_deg,
+        name="o3d_rgbd_hybrid_kf",
+    )
 
 
 def o3d_icp_point_to_plane(
@@ -594,10 +631,14 @@ def o3d_icp_point_to_plane(
 ) -> PeerTrajectory:
     """Frame-to-frame Open3D point-to-plane ICP; ``opts`` are ``IcpConfig`` fields."""
     cfg = _make_config(IcpConfig, "o3d_icp_point_to_plane", config, opts)
-    return _track(
-        frames, peer="o3d_icp_point_to_plane", make_peer=lambda K: _IcpPeer(cfg, K),
-        common=cfg, new_keyframe=_always,
-    )  # fmt: skip
+    return track(
+        frames,
+        make_registration=lambda intrinsic: _IcpPeer(cfg, intrinsic),
+        new_keyframe=_always,
+        max_step_translation=cfg.max_step_translation,
+        max_step_rotation_deg=cfg.max_step_rotation_deg,
+        name="o3d_icp_point_to_plane",
+    )
 
 
 def o3d_colored_icp(
@@ -606,10 +647,14 @@ def o3d_colored_icp(
     """Frame-to-frame Open3D multi-scale coloured ICP; ``opts`` are ``ColoredIcpConfig``
     fields."""
     cfg = _make_config(ColoredIcpConfig, "o3d_colored_icp", config, opts)
-    return _track(
-        frames, peer="o3d_colored_icp", make_peer=lambda K: _ColoredIcpPeer(cfg, K),
-        common=cfg, new_keyframe=_always,
-    )  # fmt: skip
+    return track(
+        frames,
+        make_registration=lambda intrinsic: _ColoredIcpPeer(cfg, intrinsic),
+        new_keyframe=_always,
+        max_step_translation=cfg.max_step_translation,
+        max_step_rotation_deg=cfg.max_step_rotation_deg,
+        name="o3d_colored_icp",
+    )
 
 
 PeerFn = Callable[..., PeerTrajectory]

@@ -215,7 +215,8 @@ def _atomic_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _prepare_folder(out_dir: Path, overwrite: bool) -> None:
+def _check_folder(out_dir: Path, overwrite: bool) -> list[str]:
+    """Names of this generator's files already in ``out_dir``; an error unless overwrite."""
     if out_dir.exists() and not out_dir.is_dir():
         raise DatasetError(f"output path exists and is not a folder: {out_dir}")
     existing = [name for name in _OWNED_FILES if (out_dir / name).exists()]
@@ -223,6 +224,11 @@ def _prepare_folder(out_dir: Path, overwrite: bool) -> None:
         raise DatasetError(
             f"{out_dir} already holds a sequence ({', '.join(existing)}); pass overwrite=True "
             "(CLI: --overwrite) to replace it")
+    return existing
+
+
+def _prepare_folder(out_dir: Path, overwrite: bool) -> None:
+    existing = _check_folder(out_dir, overwrite)
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in existing:
         (out_dir / name).unlink()
@@ -273,8 +279,9 @@ def generate_sequence(
         DatasetError: invalid arguments, an existing sequence, or a failed write.
     """
     config = config or SyntheticConfig()
-    plan = plan_sequence(frames=frames, seed=seed, config=config)
     out_dir = Path(out_dir)
+    _check_folder(out_dir, overwrite)  # fail before any work
+    plan = plan_sequence(frames=frames, seed=seed, config=config)
     _prepare_folder(out_dir, overwrite)
     camera = config.camera
     K = camera.K
@@ -388,16 +395,25 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     from tqdm import tqdm
 
+    bars: list[tqdm] = []
+
+    def progress(n: int) -> None:
+        if not bars:  # opened on the first frame, so a failed start prints one line only
+            bars.append(tqdm(total=args.frames, initial=0, unit="frame", desc="synthetic"))
+        bars[0].update(n)
+
     try:
         config = SyntheticConfig(width=args.width, height=args.height, fps=args.fps,
                                  sensor_noise=not args.no_sensor_noise)
-        with tqdm(total=args.frames, unit="frame", desc="synthetic") as bar:
-            out = generate_sequence(args.out_dir, frames=args.frames, seed=args.seed,
-                                    config=config, progress=bar.update,
-                                    overwrite=args.overwrite)
+        out = generate_sequence(args.out_dir, frames=args.frames, seed=args.seed,
+                                config=config, progress=progress, overwrite=args.overwrite)
     except Trust3RError as exc:
+        for bar in bars:
+            bar.close()
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    for bar in bars:
+        bar.close()
     print(out)
     return 0
 

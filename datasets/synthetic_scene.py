@@ -791,7 +791,7 @@ class TrajectoryConfig:
     height_amplitude_m: float = 0.15
     look_radius_m: float = 0.5  # look-at targets circle the centre at about this radius
     look_height_m: float = 0.75
-    look_sweep_deg: float = 30.0  # left-right sweep of the look-at target around the centre
+    look_sweep_deg: float = 45.0  # left-right sweep of the look-at target around the centre
     roll_amplitude_deg: float = 4.0
     revisit_fraction: float = 0.35  # after one lap, re-traverse this fraction of it
     jitter_position_m: float = 0.0015  # hand shake: sum of sinusoids, 1-5 Hz

@@ -42,11 +42,17 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PipelineConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
-    backend: BackendConfig = field(default_factory=BackendConfig)
+    # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
+    # information so loop edges are weighed against odometry sensibly.
+    backend: BackendConfig = field(default_factory=lambda: BackendConfig(info_scale=0.01))
     loops: LoopConfig = field(default_factory=LoopConfig)
     lost_sigma_rot: float = 0.2  # rad; weak prior edge bridging a tracking loss
     lost_sigma_trans: float = 0.2  # metres
     track_memory: bool = False  # record the peak traced memory (slow; benchmarks only)
+    # Which clock stamps a frame's pose. The pointmap comes from the depth image, so its pose
+    # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
+    # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
+    stamp: str = "depth"
 
 
 @dataclass(frozen=True)
@@ -143,6 +149,15 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     T_w_prev = T_w_prevprev = None
     lost = False
     t_start = time.perf_counter()
+    if config.stamp not in ("depth", "rgb"):
+        from slam.errors import SlamError
+
+        raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
+
+    def stamp_of(frame):
+        if config.stamp == "depth" and frame.depth_timestamp is not None:
+            return float(frame.depth_timestamp)
+        return float(frame.timestamp)
 
     def event(frame, kind, message):
         events.append(TrackingEvent(frame.index, frame.timestamp, kind, message))
@@ -167,10 +182,10 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                     event(frame, "empty_depth",
                           f"only {n_valid} valid points; waiting for a frame to start on")
                     T_w_c = np.eye(4)
-                    stamps.append(frame.timestamp)
+                    stamps.append(stamp_of(frame))
                     anchors.append((-1, T_w_c))
                     frame_seconds.append(time.perf_counter() - t0)
-                    writer.append(frame.timestamp, T_w_c)
+                    writer.append(stamp_of(frame), T_w_c)
                     if progress:
                         progress(len(stamps), None)
                     continue
@@ -239,10 +254,10 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                 if result is not None and result.used_sparse and result.ok:
                     event(frame, "sparse_init", "ORB/PnP initialisation used")
             T_w_prevprev, T_w_prev = T_w_prev, T_w_c
-            stamps.append(frame.timestamp)
+            stamps.append(stamp_of(frame))
             anchors.append((kf.kf_id, T_kf_c))
             frame_seconds.append(time.perf_counter() - t0)
-            writer.append(frame.timestamp, T_w_c)
+            writer.append(stamp_of(frame), T_w_c)
             if progress:
                 progress(len(stamps), result)
 

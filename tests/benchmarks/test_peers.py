@@ -33,7 +33,7 @@ from slam.geometry import pose_distance, se3_exp, se3_inv, transform, unproject
 W, H = 320, 240
 K = np.array([[260.0, 0.0, 159.3], [0.0, 259.0, 119.7], [0.0, 0.0, 1.0]])
 # Inside of an axis-aligned room, world metres: x in [-0.7, 0.7], y (down) in [-0.5, 0.5],
-# z in [-0.6, 1.6] (desk-scale depths, 0.8-1.5 m). The camera sees the far wall, floor,
+# z in [-0.6, 1.6] (desk-scale depths, 0.8-1.5 m). The cameras see the far wall, the
 # ceiling and both side walls: normals that span R^3, so point-to-plane ICP is well posed.
 ROOM_MIN = np.array([-0.7, -0.5, -0.6])
 ROOM_MAX = np.array([0.7, 0.5, 1.6])
@@ -262,10 +262,25 @@ def test_peer_on_real_fr1_rpy(rpy_frames, name):
     assert traj.T_w_c.shape == (N_REAL, 4, 4) and np.all(np.isfinite(traj.T_w_c))
     assert traj.failures <= 2
     m = evaluate(traj.timestamps, traj.T_w_c, gt_t, gt_T)
-    # Observed (320x240, 30 frames): ATE 0.016-0.025 m, RPE 5-7 mm/frame. A constant
-    # (identity) trajectory scores about 0.05 m ATE here, so 0.04 m is a real bound.
+    # Observed (320x240, 30 frames): ATE 0.016-0.025 m, RPE 5-7 mm and 0.5-0.85 deg per
+    # frame (RGB-D SLAM's published trajectory scores 0.012 m, 6.2 mm, 0.49 deg on these
+    # frames: per-frame RPE here is dominated by the ground truth's own noise).
     assert m.ate_rmse < 0.04, m.to_dict()
-    assert m.rpe_trans_rmse < 0.015, m.to_dict()
+    assert m.rpe_trans_rmse < 0.012 and m.rpe_rot_rmse < 1.2, m.to_dict()
+    # The camera turns 63 deg in this second; standing still would miss all of it.
+    T_gt_0_n = se3_inv(gt_pose(gt_t, gt_T, traj.timestamps[0])) @ gt_pose(
+        gt_t, gt_T, traj.timestamps[-1]
+    )
+    _, gt_angle = pose_distance(np.eye(4), T_gt_0_n)
+    _, err_angle = pose_distance(T_gt_0_n, se3_inv(traj.T_w_c[0]) @ traj.T_w_c[-1])
+    assert gt_angle > math.radians(50) and err_angle < 0.15 * gt_angle
+
+
+def gt_pose(gt_t: np.ndarray, gt_T: np.ndarray, t: float) -> np.ndarray:
+    """Ground-truth pose nearest in time (mocap at 100 Hz: within 5 ms)."""
+    k = int(np.argmin(np.abs(gt_t - t)))
+    assert abs(gt_t[k] - t) < 0.01
+    return gt_T[k]
 
 
 def test_cli_writes_trajectory_and_prints_metrics(rpy_dir, tmp_path, capsys):

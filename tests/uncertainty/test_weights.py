@@ -1,0 +1,351 @@
+"""uncertainty.weights against independent references: np.linalg inverses and Cholesky,
+per-point Student-t IRLS formulas, frame-rotation invariance, and robustness to bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from uncertainty import niw
+from uncertainty import weights as W
+from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.prediction import Prediction
+
+
+def _rot(seed):
+    return Rotation.random(random_state=seed).as_matrix()
+
+
+def _niw_pred(rng, n, spread=0.7):
+    kappa, nu, L = niw.params_from_raw(rng.normal(scale=spread, size=(n, 8)))
+    points = rng.normal(scale=0.5, size=(n, 3)) + [0.0, 0.0, 2.0]
+    var = rng.uniform(1e-4, 1e-2, size=n)
+    A = rng.normal(scale=0.05, size=(n, 3, 3))
+    cov = A @ np.swapaxes(A, 1, 2) + 1e-4 * np.eye(3)
+    return {"points": points, "kappa": kappa, "nu": nu, "L": L, "conf": 1 + 4 * rng.random(n),
+            "var": var, "cov": cov, "valid": np.ones(n, dtype=bool)}
+
+
+def _psi(L):
+    return L @ np.swapaxes(L, -1, -2)
+
+
+def _total_ref(p):
+    return ((p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 4)))[:, None, None] * _psi(p["L"])
+
+
+# --------------------------------------------------------------------------- schemes vs references
+
+
+@pytest.mark.parametrize("n", [50, 2 * W._CHUNK + 7])  # the second spans chunk boundaries
+def test_niw_full_equals_linalg_inverse_of_fused_covariance(n):
+    rng = np.random.default_rng(0)
+    pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(1)
+    res = W.compute("niw_full", R, pp, pq)
+    ref = np.linalg.inv(R @ _total_ref(pp) @ R.T + _total_ref(pq))
+    assert res.valid.all()
+    np.testing.assert_allclose(res.info, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
+    np.testing.assert_allclose(res.weight, np.trace(ref, axis1=1, axis2=2) / 3, rtol=1e-8)
+
+
+@pytest.mark.parametrize("readout", ["aleatoric", "epistemic"])
+def test_niw_full_readouts_and_public_code_variant(readout):
+    rng = np.random.default_rng(2)
+    pp, pq, R = _niw_pred(rng, 40), _niw_pred(rng, 40), _rot(3)
+    dp = niw.decompose(pp["kappa"], pp["nu"], pp["L"], "public_code")
+    dq = niw.decompose(pq["kappa"], pq["nu"], pq["L"], "public_code")
+    res = W.compute("niw_full", R, pp, pq, readout=readout, variant="public_code")
+    ref = np.linalg.inv(R @ dp[readout] @ R.T + dq[readout])
+    np.testing.assert_allclose(res.info, ref, rtol=1e-8)
+
+
+@pytest.mark.parametrize("scheme, readout", [("niw_alea", "aleatoric"),
+                                             ("niw_epi", "epistemic"), ("niw_total", "total")])
+def test_niw_isotropic_is_three_over_fused_trace(scheme, readout):
+    rng = np.random.default_rng(4)
+    pp, pq, R = _niw_pred(rng, 60), _niw_pred(rng, 60), _rot(5)
+    c = {"aleatoric": lambda p: 1 / (p["nu"] - 4),
+         "epistemic": lambda p: 1 / (p["kappa"] * (p["nu"] - 4)),
+         "total": lambda p: (p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 4))}[readout]
+    tr = sum(c(p) * np.trace(_psi(p["L"]), axis1=1, axis2=2) for p in (pp, pq))
+    res = W.compute(scheme, R, pp, pq)
+    np.testing.assert_allclose(res.weight, 3 / tr, rtol=1e-10)
+    np.testing.assert_allclose(res.info, (3 / tr)[:, None, None] * np.eye(3), rtol=1e-10)
+
+
+def test_niw_isotropic_equals_full_when_covariances_are_isotropic():
+    rng = np.random.default_rng(6)
+    pp, pq = _niw_pred(rng, 20), _niw_pred(rng, 20)
+    for p in (pp, pq):
+        p["L"] = rng.uniform(0.01, 0.1, size=20)[:, None, None] * np.eye(3)
+    a = W.compute("niw_total", _rot(7), pp, pq)
+    b = W.compute("niw_full", _rot(7), pp, pq, readout="total")
+    np.testing.assert_allclose(a.info, b.info, rtol=1e-9, atol=1e-9 * b.info.max())
+
+
+@pytest.mark.parametrize("with_residual", [True, False])
+def test_student_t_weights_match_formula(with_residual):
+    rng = np.random.default_rng(8)
+    n = 80
+    pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(9)
+    r = rng.normal(scale=0.3, size=(n, 3)) if with_residual else None
+    res = W.compute("student_t", R, pp, pq, residual=r)
+    St = [((p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 2)))[:, None, None] * _psi(p["L"])
+          for p in (pp, pq)]
+    Sigma = R @ St[0] @ R.T + St[1]
+    nu_t = np.minimum(pp["nu"], pq["nu"]) - 2
+    if r is None:
+        delta = np.zeros(n)
+    else:
+        delta = np.einsum("ni,ni->n", r, np.linalg.solve(Sigma, r[..., None])[..., 0])
+    w = (nu_t + 3) / (nu_t + delta)
+    ref = w[:, None, None] * np.linalg.inv(Sigma)
+    np.testing.assert_allclose(res.info, ref, rtol=1e-8)
+    if with_residual:  # outliers are down-weighted relative to the mode
+        assert np.all(w < (nu_t + 3) / nu_t)
+
+
+def test_conf_scheme_is_geometric_mean_with_threshold():
+    rng = np.random.default_rng(10)
+    pp, pq = _niw_pred(rng, 30), _niw_pred(rng, 30)
+    pp["conf"][:5] = 1.0
+    pq["conf"][:5] = 1.0
+    res = W.compute("conf", np.eye(3), pp, pq, conf_min=1.2, sigma0=0.02)
+    w = np.sqrt(pp["conf"] * pq["conf"])
+    expect = np.where(w >= 1.2, w, 0.0) / 0.02**2
+    np.testing.assert_allclose(res.weight, expect, rtol=1e-12)
+    np.testing.assert_array_equal(res.valid, w >= 1.2)
+    assert not res.valid[:5].any()
+    np.testing.assert_allclose(res.info, expect[:, None, None] * np.eye(3), rtol=1e-12)
+    uni = W.compute("uniform", np.eye(3), pp, pq)
+    np.testing.assert_allclose(uni.info, np.broadcast_to(np.eye(3) / 0.01**2, (30, 3, 3)))
+
+
+def test_sensor_covariance_eigenstructure():
+    """Eigenvector along the ray with sigma_axial^2, two perpendicular with sigma_lat^2."""
+    pts = np.array([[0.3, -0.2, 1.5], [0.0, 0.0, 4.0], [-1.0, 0.5, 2.5]])
+    C = W.sensor_covariance(pts, f=500.0, sigma_px=0.8, axial_floor=2e-3)
+    for p, c in zip(pts, C):
+        ray = p / np.linalg.norm(p)
+        sa2 = (1.425e-3 * p[2] ** 2) ** 2 + 2e-3**2
+        sl2 = (p[2] * 0.8 / 500.0) ** 2
+        np.testing.assert_allclose(c @ ray, sa2 * ray, rtol=1e-10)
+        perp = np.cross(ray, [1.0, 0.0, 0.0])
+        perp /= np.linalg.norm(perp)
+        np.testing.assert_allclose(c @ perp, sl2 * perp, rtol=1e-9, atol=1e-15)
+    bad = W.sensor_covariance(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, np.nan]]))
+    assert np.all(np.isnan(bad))
+
+
+def test_sensor_scheme_and_hetero_equal_inverse_of_fused_covariance():
+    rng = np.random.default_rng(11)
+    pp, pq, R = _niw_pred(rng, 40), _niw_pred(rng, 40), _rot(12)
+    res = W.compute("sensor", R, pp, pq)
+    Cp, Cq = W.sensor_covariance(pp["points"]), W.sensor_covariance(pq["points"])
+    np.testing.assert_allclose(res.info, np.linalg.inv(R @ Cp @ R.T + Cq), rtol=1e-8)
+    own = W.compute("sensor", R, pp, pq, use_cov=True)  # uses the 'cov' fields
+    np.testing.assert_allclose(own.info, np.linalg.inv(R @ pp["cov"] @ R.T + pq["cov"]),
+                               rtol=1e-8)
+    het = W.compute("hetero", R, pp, pq)
+    np.testing.assert_allclose(het.info, own.info, rtol=1e-10)
+    del pp["cov"], pq["cov"]
+    het_var = W.compute("hetero", R, pp, pq)
+    np.testing.assert_allclose(het_var.info, np.eye(3) / (pp["var"] + pq["var"])[:, None, None],
+                               rtol=1e-12)
+
+
+def test_frame_rotation_leaves_whitened_residual_norms_unchanged():
+    """Rotate camera j by A and camera i by B: p' = A p, q' = B q, R' = B R A^T, r' = B r."""
+    rng = np.random.default_rng(13)
+    n = 50
+    pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(14)
+    r = rng.normal(scale=0.05, size=(n, 3))
+    A, B = _rot(15), _rot(16)
+
+    def rotate(p, Q):
+        out = dict(p)
+        out["points"] = p["points"] @ Q.T
+        out["L"] = np.linalg.cholesky(Q @ _psi(p["L"]) @ Q.T)
+        out["cov"] = Q @ p["cov"] @ Q.T
+        return out
+
+    pp2, pq2, R2, r2 = rotate(pp, A), rotate(pq, B), B @ R @ A.T, r @ B.T
+    for scheme in ("uniform", "conf", "niw_alea", "niw_epi", "niw_total", "niw_full",
+                   "student_t", "hetero"):
+        a = W.compute(scheme, R, pp, pq, residual=r)
+        b = W.compute(scheme, R2, pp2, pq2, residual=r2)
+        ea = np.einsum("ni,nij,nj->n", r, a.info, r)
+        eb = np.einsum("ni,nij,nj->n", r2, b.info, r2)
+        np.testing.assert_allclose(eb, ea, rtol=1e-7, err_msg=scheme)
+        np.testing.assert_allclose(b.weight, a.weight, rtol=1e-7, err_msg=scheme)
+
+
+# --------------------------------------------------------------------------- robustness
+
+
+@pytest.mark.parametrize("scheme", list(W.SCHEMES))
+def test_invalid_and_non_finite_inputs_give_zero_weight_never_nan(scheme):
+    rng = np.random.default_rng(17)
+    n = 24
+    pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(18)
+    r = rng.normal(scale=0.01, size=(n, 3))
+    pp["points"][0, 1] = np.nan
+    pp["valid"][1] = False
+    pq["conf"][2] = np.inf
+    pq["kappa"][3] = -1.0
+    pp["nu"][4] = 4.0
+    pp["L"][5, 0, 2] = 0.3  # not lower triangular
+    pq["L"][6, 1, 1] = -0.1
+    pq["L"][7, 2, 0] = np.inf
+    pp["var"][8] = 0.0
+    pq["cov"][9] = -np.eye(3)
+    pq["cov"][10, 0, 1] = np.nan
+    r[11] = np.nan  # only student_t reads the residual
+    pp["points"][12, 2] = -1.0  # behind the camera: invalid for the sensor model only
+    field_bad = {"uniform": [0, 1], "conf": [0, 1, 2], "sensor": [0, 1, 12],
+                 "niw_alea": [0, 1, 3, 4, 5, 6, 7], "niw_epi": [0, 1, 3, 4, 5, 6, 7],
+                 "niw_total": [0, 1, 3, 4, 5, 6, 7], "niw_full": [0, 1, 3, 4, 5, 6, 7],
+                 "student_t": [0, 1, 3, 4, 5, 6, 7, 11], "hetero": [0, 1, 9, 10]}[scheme]
+    with np.errstate(all="raise"):  # no hidden floating-point warnings either
+        res = W.compute(scheme, R, pp, pq, residual=r)
+    expect_valid = np.ones(n, dtype=bool)
+    expect_valid[field_bad] = False
+    if scheme == "conf":
+        expect_valid &= np.sqrt(pp["conf"] * pq["conf"]) >= 1.5
+    np.testing.assert_array_equal(res.valid, expect_valid)
+    assert np.all(np.isfinite(res.info)) and np.all(np.isfinite(res.weight))
+    assert np.all(res.info[~res.valid] == 0) and np.all(res.weight[~res.valid] == 0)
+    assert np.all(res.weight[res.valid] > 0)
+    assert np.all(np.isfinite(res.sqrt_info))
+    # valid pairs are unaffected by their invalid neighbours
+    keep = np.nonzero(res.valid)[0]
+    sub = W.compute(scheme, R, {k: v[keep] for k, v in pp.items()},
+                    {k: v[keep] for k, v in pq.items()}, residual=r[keep])
+    np.testing.assert_allclose(res.info[keep], sub.info, rtol=1e-12)
+
+
+def test_unknown_scheme_option_and_missing_field_errors():
+    rng = np.random.default_rng(19)
+    pp, pq = _niw_pred(rng, 5), _niw_pred(rng, 5)
+    with pytest.raises(UnknownNameError) as info:
+        W.compute("niw_fancy", np.eye(3), pp, pq)
+    for name in W.SCHEMES:
+        assert name in str(info.value)
+    with pytest.raises(UncertaintyError, match="unknown option.*'sigma_px'"):
+        W.compute("niw_full", np.eye(3), pp, pq, sigma_px=1.0)
+    with pytest.raises(UnknownNameError, match="aleatoric, epistemic, total"):
+        W.compute("niw_full", np.eye(3), pp, pq, readout="mean")
+    del pq["kappa"]
+    with pytest.raises(UncertaintyError, match="scheme 'niw_epi' needs field 'kappa' in pred_q"):
+        W.compute("niw_epi", np.eye(3), pp, pq)
+    with pytest.raises(UncertaintyError, match="'cov' or 'var'"):
+        W.compute("hetero", np.eye(3), {"points": pp["points"]}, {"points": pp["points"]})
+
+
+def test_global_shape_errors_raise():
+    rng = np.random.default_rng(20)
+    pp, pq = _niw_pred(rng, 6), _niw_pred(rng, 5)
+    with pytest.raises(UncertaintyError, match="6 points but pred_q has 5"):
+        W.compute("niw_full", np.eye(3), pp, pq)
+    pq = _niw_pred(rng, 6)
+    with pytest.raises(UncertaintyError, match="rotation"):
+        W.compute("niw_full", 2 * np.eye(3), pp, pq)
+    with pytest.raises(UncertaintyError, match=r"residual: expected shape \(6, 3\)"):
+        W.compute("student_t", np.eye(3), pp, pq, residual=np.zeros((6, 2)))
+    pq["L"] = pq["L"][:, :2]
+    with pytest.raises(UncertaintyError, match=r"pred_q\['L'\]: expected shape \(N, 3, 3\)"):
+        W.compute("niw_full", np.eye(3), pp, pq)
+
+
+def test_normalise_option():
+    rng = np.random.default_rng(21)
+    pp, pq = _niw_pred(rng, 40), _niw_pred(rng, 40)
+    base = W.compute("niw_epi", np.eye(3), pp, pq)
+    for mode, stat in (("mean", np.mean), ("max", np.max), ("median", np.median)):
+        res = W.compute("niw_epi", np.eye(3), pp, pq, normalise=mode)
+        assert np.isclose(stat(res.weight), 1.0)
+        np.testing.assert_allclose(res.info * stat(base.weight), base.info, rtol=1e-12)
+        np.testing.assert_allclose(W.normalise_weights(base.weight, mode), res.weight)
+    with pytest.raises(UnknownNameError, match="max, mean, median"):
+        W.normalise_weights(base.weight, "sum")
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def test_sqrt_information_upper_triangular_and_reconstructs_info():
+    rng = np.random.default_rng(22)
+    A = rng.normal(size=(30, 3, 3))
+    info = A @ np.swapaxes(A, 1, 2) + 1e-3 * np.eye(3)
+    info[0] = 0.0
+    v = rng.normal(size=3)
+    info[1] = np.outer(v, v)  # rank 1
+    info[2] = np.diag([4.0, 0.0, 9.0])  # rank 2
+    U = W.sqrt_information(info)
+    assert np.all(U[:, [1, 2, 2], [0, 0, 1]] == 0)
+    np.testing.assert_allclose(np.swapaxes(U, 1, 2) @ U, info, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(U[3:], np.swapaxes(np.linalg.cholesky(info[3:]), 1, 2),
+                               rtol=1e-10)
+    assert np.all(U[0] == 0)
+    r = rng.normal(size=(30, 3))
+    np.testing.assert_allclose(np.sum((U @ r[..., None])[..., 0] ** 2, axis=1),
+                               np.einsum("ni,nij,nj->n", r, info, r), rtol=1e-9, atol=1e-12)
+
+
+def test_inv_sym3_and_fuse_pair_covariance():
+    rng = np.random.default_rng(23)
+    A = rng.normal(size=(2, 4, 3, 3))
+    S = A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(3)
+    inv, ok = W.inv_sym3(S)
+    assert inv.shape == (2, 4, 3, 3) and ok.shape == (2, 4) and ok.all()
+    np.testing.assert_allclose(inv, np.linalg.inv(S), rtol=1e-10)
+    S[0, 1] = np.diag([1.0, 1.0, 0.0])
+    S[1, 2] = -np.eye(3)
+    inv, ok = W.inv_sym3(S)
+    assert not ok[0, 1] and not ok[1, 2] and np.all(inv[0, 1] == 0) and np.all(inv[1, 2] == 0)
+    R = _rot(24)
+    Cp, Cq = S[0, 0], S[1, 0]
+    np.testing.assert_allclose(W.fuse_pair_covariance(R, Cp[None], Cq[None])[0],
+                               R @ Cp @ R.T + Cq, rtol=1e-12)
+
+
+def test_validity_mask_and_prediction_sample_layout():
+    rng = np.random.default_rng(25)
+    H, Wd = 6, 8
+    kappa, nu, L = niw.params_from_raw(rng.normal(size=(H, Wd, 8)))
+    points = (rng.normal(size=(H, Wd, 3)) + [0, 0, 2]).astype(np.float32)
+    valid = np.ones((H, Wd), dtype=bool)
+    valid[0, 0] = False
+    pred = Prediction(points=points, valid=valid, kappa=kappa.astype(np.float32),
+                      nu=nu.astype(np.float32), L=L.astype(np.float32))
+    v, u = np.array([0, 1, 2, 5]), np.array([0, 3, 4, 7])
+    sample = pred.sample(v, u)
+    np.testing.assert_array_equal(W.validity_mask(sample), [False, True, True, True])
+    res = W.compute("niw_full", np.eye(3), sample, sample)
+    np.testing.assert_array_equal(res.valid, [False, True, True, True])
+
+
+def test_scheme_registry_documents_each_scheme():
+    assert set(W.SCHEMES) == {"uniform", "conf", "sensor", "niw_alea", "niw_epi",
+                              "niw_total", "niw_full", "student_t", "hetero"}
+    for name, scheme in W.SCHEMES.items():
+        assert scheme.name == name and len(scheme.__doc__) > 80
+        assert isinstance(scheme.fields, tuple)
+    assert W.SCHEMES["niw_full"].fields == ("kappa", "nu", "L")
+    with pytest.raises(TypeError):
+        W.SCHEMES["new"] = W.SCHEMES["conf"]
+
+
+def test_numpy_only_modules_do_not_import_torch_or_gtsam():
+    code = (
+        "import sys\n"
+        "import uncertainty.niw, uncertainty.nig, uncertainty.hetero, uncertainty.weights\n"
+        "import uncertainty.adapters\n"
+        "bad = [m for m in ('torch', 'gtsam') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
