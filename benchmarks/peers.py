@@ -29,10 +29,12 @@ Conventions:
 - The world frame is the first camera: ``T_w_c[0] = I`` (OpenCV axes, metres). TUM
   evaluation aligns with SE(3), so this choice does not change ATE or RPE.
 - The initial guess is constant velocity: ``T_w_k ~ T_w_{k-1} @ T_{k-2}_{k-1}``. A failed
-  step (Open3D reports no success, ICP fitness below ``min_fitness``, or the step exceeds
-  ``max_step_translation`` / ``max_step_rotation_deg``) keeps that guess as the pose, is
-  counted in ``PeerTrajectory.failures``, and the next frame is registered against the
-  last frame that did track.
+  step (Open3D reports no success; RGB-D odometry overlap below ``min_overlap``, because
+  Open3D reports success with the initial guess when no pixel corresponds; ICP fitness
+  below ``min_fitness``; or a step beyond ``max_step_translation`` /
+  ``max_step_rotation_deg``) keeps that guess as the pose, is counted in
+  ``PeerTrajectory.failures``, and the next frame is registered against the last frame
+  that did track. ``track`` is that loop; any ``Registration`` can be plugged into it.
 - Depth comes in metres (float32, 0 or NaN = missing): RGBD images are made with
   ``depth_scale=1.0`` and ``depth_trunc=depth_max``; intrinsics are ``K`` and the image size.
 """

@@ -49,6 +49,12 @@ class UnknownSensorModelError(DatasetError, KeyError):
         return str(self.args[0])
 
 
+def _as_float(x) -> np.ndarray:
+    """float32 arrays stay float32 (images); anything else becomes float64."""
+    x = np.asarray(x)
+    return x if x.dtype == np.float32 else x.astype(np.float64)
+
+
 def kinect_axial_sigma(z, theta=0.0):
     """Axial (along-ray depth) standard deviation of a Kinect v1, Nguyen et al. 2012 eq. (2).
 
@@ -58,15 +64,15 @@ def kinect_axial_sigma(z, theta=0.0):
             [0, pi/2); broadcast against ``z``.
 
     Returns:
-        sigma_z in metres, float64 with the broadcast shape of ``z`` and ``theta``
-        (a Python float for scalar inputs).
+        sigma_z in metres with the broadcast shape of ``z`` and ``theta``: float32 for
+        float32 arrays, else float64 (a Python float for scalar inputs).
 
     Example:
         >>> round(kinect_axial_sigma(2.0), 5)  # 0.0012 + 0.0019 * 1.6**2
         0.006064
     """
-    z = np.asarray(z, dtype=np.float64)
-    theta = np.clip(np.asarray(theta, dtype=np.float64), 0.0, np.pi / 2 - 1e-3)
+    z, theta = _as_float(z), _as_float(theta)
+    theta = np.clip(theta, 0.0, np.pi / 2 - 1e-3)
     grazing = theta**2 / (np.pi / 2 - theta) ** 2
     sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2 + 0.0001 / np.sqrt(np.maximum(z, 1e-6)) * grazing
     return float(sigma) if sigma.ndim == 0 else sigma
@@ -89,7 +95,7 @@ def kinect_lateral_sigma_px(theta):
     theta in radians (their fit is for 10-60 degrees; it is used here up to the grazing
     cut-off).
     """
-    theta = np.clip(np.asarray(theta, dtype=np.float64), 0.0, np.pi / 2 - 1e-3)
+    theta = np.clip(_as_float(theta), 0.0, np.pi / 2 - 1e-3)
     sigma = 0.8 + 0.035 * theta / (np.pi / 2 - theta)
     return float(sigma) if sigma.ndim == 0 else sigma
 
@@ -232,16 +238,11 @@ def _flying_pixels(z: np.ndarray, config: KinectConfig, rng: np.random.Generator
     ``z_nb`` is the 4-neighbour with the largest jump; an edge is a jump larger than
     ``edge_jump_abs_m + edge_jump_rel z``. ``z`` is (H, W) float32 with 0 for no surface.
     """
+    zp = np.pad(z, 1, mode="edge")
     best = np.zeros_like(z)
-    for axis in (0, 1):
-        diff = np.diff(z, axis=axis)  # z[k + 1] - z[k]
-        pad = [(0, 0), (0, 0)]
-        pad[axis] = (0, 1)
-        fwd = np.pad(diff, pad)  # neighbour after minus self
-        pad[axis] = (1, 0)
-        bwd = -np.pad(diff, pad)  # neighbour before minus self
-        for cand in (fwd, bwd):
-            np.copyto(best, cand, where=np.abs(cand) > np.abs(best))
+    for nb in (zp[1:-1, 2:], zp[1:-1, :-2], zp[2:, 1:-1], zp[:-2, 1:-1]):
+        cand = nb - z
+        np.copyto(best, cand, where=(np.abs(cand) > np.abs(best)) & (nb > 0.0))
     edge = (np.abs(best) > config.edge_jump_abs_m + config.edge_jump_rel * z) & (z > 0.0)
     u = rng.random(z.shape, dtype=np.float32)
     # One uniform decides (u < p) and, rescaled, the mixing weight: both stay U(0, 1).

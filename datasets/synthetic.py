@@ -89,6 +89,8 @@ class SyntheticConfig:
         sensor_noise: False writes the ground-truth depth as the sensor depth.
         png_compression: cv2 PNG compression level 0-9 (1: fast, files ~1.3x larger).
         write_threads: background threads writing PNGs (0: write in the calling thread).
+        parallel_depth: render each frame's depth view in a worker thread while the
+            colour view renders in the caller (Open3D and numpy release the GIL).
         scene, trajectory, sensor, render: the parts' own configurations.
     """
 
@@ -102,6 +104,7 @@ class SyntheticConfig:
     sensor_noise: bool = True
     png_compression: int = 1
     write_threads: int = 2
+    parallel_depth: bool = True
     scene: SceneConfig = field(default_factory=SceneConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     sensor: KinectConfig = field(default_factory=KinectConfig)
@@ -135,7 +138,7 @@ class SyntheticConfig:
         return BASE_CAMERA.scaled(self.width, self.height)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SequencePlan:
     """The deterministic part of a sequence: world, path and clocks (no images yet).
 
@@ -203,8 +206,12 @@ def _depth_png(depth_m: np.ndarray) -> np.ndarray:
 
 def _write_png(path: Path, image: np.ndarray, compression: int) -> None:
     """Write a PNG under a temporary name, then rename: a file exists only when complete."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    if image.ndim == 3:
+        # Noisy colour images: Huffman-only deflate is faster and smaller than LZ77 here.
+        params += [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
     tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, compression]):
+    if not cv2.imwrite(str(tmp), image, params):
         raise DatasetError(f"cannot write image {path}")
     os.replace(tmp, path)
 
@@ -213,6 +220,77 @@ def _atomic_text(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
+
+
+class _FrameWriter:
+    """Writes frames' PNGs in background threads and appends their list lines in order.
+
+    A frame's lines are appended (and flushed) only after all its images are on disk, so
+    the lists always describe a readable prefix. At most ``max_pending`` frames wait for
+    their writes (memory stays bounded when rendering outpaces the disk).
+    """
+
+    def __init__(self, out_dir: Path, *, seed: int, threads: int, compression: int,
+                 progress: Callable[[int], object] | None, max_pending: int = 4):
+        self.out_dir, self.compression, self.progress = out_dir, compression, progress
+        self.max_pending = max_pending
+        self.pool = ThreadPoolExecutor(threads) if threads else None
+        self.pending: list[tuple[list[Future], dict[str, str]]] = []
+        self.lists = {}
+        for name, (_, header) in _LISTS.items():
+            f = open(out_dir / name, "w", encoding="utf-8")  # closed by abort()
+            f.write(f"{header}\n# file: 'synthetic seed={seed}'\n# timestamp filename\n")
+            f.flush()
+            self.lists[name] = f
+
+    def _submit(self, path: Path, image: np.ndarray) -> Future:
+        if self.pool is not None:
+            return self.pool.submit(_write_png, path, image, self.compression)
+        done: Future = Future()
+        _write_png(path, image, self.compression)
+        done.set_result(None)
+        return done
+
+    def add(self, images: dict[str, tuple[str, np.ndarray]]) -> None:
+        """Queue one frame: list file name -> (time stamp text, image)."""
+        futures, lines = [], {}
+        for name, (stamp, image) in images.items():
+            folder = _LISTS[name][0]
+            futures.append(self._submit(self.out_dir / folder / f"{stamp}.png", image))
+            lines[name] = f"{stamp} {folder}/{stamp}.png\n"
+        self.pending.append((futures, lines))
+        self._drain(wait_for=len(self.pending) - self.max_pending)
+
+    def _drain(self, wait_for: int) -> None:
+        """List finished frames in order, first waiting for the oldest ``wait_for`` ones."""
+        while self.pending:
+            futures, lines = self.pending[0]
+            if wait_for <= 0 and not all(f.done() for f in futures):
+                return
+            self.pending.pop(0)
+            for f in futures:
+                f.result()  # re-raises a failed write before its lines are listed
+            for name, line in lines.items():
+                self.lists[name].write(line)
+                self.lists[name].flush()
+            wait_for -= 1
+            if self.progress is not None:
+                self.progress(1)
+
+    def close(self) -> None:
+        """Wait for every write and list every frame."""
+        self._drain(wait_for=len(self.pending))
+
+    def abort(self) -> None:
+        """Stop the writers; list the frames whose images did reach the disk; close lists."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        while self.pending and all(f.done() and not f.cancelled() and f.exception() is None
+                                   for f in self.pending[0][0]):
+            for name, line in self.pending.pop(0)[1].items():
+                self.lists[name].write(line)
+        for f in self.lists.values():
+            f.close()
 
 
 def _check_folder(out_dir: Path, overwrite: bool) -> list[str]:
@@ -289,80 +367,42 @@ def generate_sequence(
     _atomic_text(out_dir / "synthetic.yaml", yaml.safe_dump(_metadata(plan, frames),
                                                             sort_keys=False))
     tum.write_trajectory(out_dir / "groundtruth.txt", plan.gt_times, plan.poses(plan.gt_times))
-    renderer = SceneRenderer(plan.room, noise_seed=int(_rng(seed, _STREAM_NOISE_GRID).integers(
-        2**31)), config=config.render)
+    noise_seed = int(_rng(seed, _STREAM_NOISE_GRID).integers(2**31))
+    renderer = SceneRenderer(plan.room, noise_seed=noise_seed, config=config.render)
     rgb_poses, depth_poses = plan.poses(plan.rgb_times), plan.poses(plan.depth_times)
     pixel_scale = config.width / BASE_CAMERA.width
 
-    lists = {}
-    for name, (_, header) in _LISTS.items():
-        f = open(out_dir / name, "w", encoding="utf-8")  # closed in the finally below
-        f.write(f"{header}\n# file: 'synthetic seed={seed}'\n# timestamp filename\n")
-        f.flush()
-        lists[name] = f
-    pool = ThreadPoolExecutor(config.write_threads) if config.write_threads else None
-    pending: list[tuple[list[Future], dict[str, str]]] = []
+    def depth_branch(i: int, sensor_rng: np.random.Generator):
+        view = renderer.render_depth(depth_poses[i], K, config.width, config.height,
+                                     baseline_m=config.sensor.baseline_m)
+        if not config.sensor_noise:
+            return view, view.surfaces.depth
+        return view, simulate_kinect_depth(view.surfaces, config=config.sensor, rng=sensor_rng,
+                                           pixel_scale=pixel_scale)
 
-    def write(path: Path, image: np.ndarray) -> Future:
-        if pool is not None:
-            return pool.submit(_write_png, path, image, config.png_compression)
-        done: Future = Future()
-        _write_png(path, image, config.png_compression)
-        done.set_result(None)
-        return done
-
-    def drain(block: bool) -> None:
-        while pending and (block or all(f.done() for f in pending[0][0])):
-            futures, lines = pending.pop(0)
-            for f in futures:
-                f.result()  # re-raises a failed write before its lines are listed
-            for name, line in lines.items():
-                lists[name].write(line)
-                lists[name].flush()
-            if progress is not None:
-                progress(1)
-
+    depth_pool = ThreadPoolExecutor(1) if config.parallel_depth else None
+    writer = _FrameWriter(out_dir, seed=seed, threads=config.write_threads,
+                          compression=config.png_compression, progress=progress)
     try:
         for i in range(frames):
-            frame_rng = _rng(seed, _STREAM_FRAME, i)
-            rgb_rng, sensor_rng = frame_rng.spawn(2)
+            rgb_rng, sensor_rng = _rng(seed, _STREAM_FRAME, i).spawn(2)
+            if depth_pool is not None:
+                depth_job = depth_pool.submit(depth_branch, i, sensor_rng)
             rgb = renderer.render_rgb(rgb_poses[i], K, config.width, config.height, rgb_rng)
-            view = renderer.render_depth(depth_poses[i], K, config.width, config.height,
-                                         baseline_m=config.sensor.baseline_m)
-            gt_depth = view.surfaces.depth
-            if config.sensor_noise:
-                depth = simulate_kinect_depth(view.surfaces, config=config.sensor,
-                                              rng=sensor_rng, pixel_scale=pixel_scale)
-            else:
-                depth = gt_depth
+            view, depth = (depth_job.result() if depth_pool is not None
+                           else depth_branch(i, sensor_rng))
             t_rgb, t_depth = f"{plan.rgb_times[i]:.6f}", f"{plan.depth_times[i]:.6f}"
-            futures = [
-                write(out_dir / "rgb" / f"{t_rgb}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)),
-                write(out_dir / "depth" / f"{t_depth}.png", _depth_png(depth)),
-                write(out_dir / "gt_depth" / f"{t_depth}.png", _depth_png(gt_depth)),
-                write(out_dir / "masks" / f"{t_depth}.png", view.material),
-            ]
-            lines = {
-                "rgb.txt": f"{t_rgb} rgb/{t_rgb}.png\n",
-                "depth.txt": f"{t_depth} depth/{t_depth}.png\n",
-                "gt_depth.txt": f"{t_depth} gt_depth/{t_depth}.png\n",
-                "masks.txt": f"{t_depth} masks/{t_depth}.png\n",
-            }
-            pending.append((futures, lines))
-            drain(block=False)
-        drain(block=True)
+            writer.add({
+                "rgb.txt": (t_rgb, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)),
+                "depth.txt": (t_depth, _depth_png(depth)),
+                "gt_depth.txt": (t_depth, _depth_png(view.surfaces.depth)),
+                "masks.txt": (t_depth, view.material),
+            })
+        writer.close()
     finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-        # After an interruption, list the frames whose images did reach the disk.
-        while pending and all(f.done() and not f.cancelled() and f.exception() is None
-                              for f in pending[0][0]):
-            drain_one = pending[:1]
-            pending[:1] = []
-            for name, line in drain_one[0][1].items():
-                lists[name].write(line)
-        for f in lists.values():
-            f.close()
+        if depth_pool is not None:
+            depth_pool.shutdown(wait=True, cancel_futures=True)
+        writer.abort()
     logger.info("wrote %d frames of seed %d to %s (room %.1f x %.1f x %.1f m)", frames, seed,
                 out_dir, *plan.room.size)
     return out_dir

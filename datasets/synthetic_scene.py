@@ -650,16 +650,20 @@ class SceneRenderer:
     # -- colour
 
     def _albedo(self, p: np.ndarray, prim: np.ndarray) -> np.ndarray:
-        p_tex = p + self._offset[prim]
-        noise = self.noise(p_tex * self._inv_cell[prim])
+        """Linear RGB albedo (N, 3) float32 of the points p (N, 3) on primitives prim (N,)."""
         albedo = np.empty_like(p)
         codes = self._texture[prim]
         for code in np.flatnonzero(np.bincount(codes, minlength=len(self._texture_names))):
             sel = np.flatnonzero(codes == code)
             ps = prim[sel]
-            albedo[sel] = TEXTURES[self._texture_names[code]](TextureSample(
-                p=p_tex[sel], noise=noise[sel], color_a=self._color_a[ps],
-                color_b=self._color_b[ps], scale=self._scale[ps],
+            name = self._texture_names[code]
+            if name == "plain":  # plain paint: no pattern, skip the noise lookup
+                albedo[sel] = self._color_a[ps]
+                continue
+            p_tex = p[sel] + self._offset[ps]
+            albedo[sel] = TEXTURES[name](TextureSample(
+                p=p_tex, noise=self.noise(p_tex * self._inv_cell[ps]),
+                color_a=self._color_a[ps], color_b=self._color_b[ps], scale=self._scale[ps],
             ))
         return albedo
 
@@ -669,21 +673,25 @@ class SceneRenderer:
         rgb = self._albedo(p, prim)
         to_light = self._light - p
         dist2 = _dot(to_light, to_light)
-        inv_dist = 1.0 / np.sqrt(np.maximum(dist2, 1e-12))
-        n_dot_d = _dot(n, d)
+        inv_dist = 1.0 / np.sqrt(dist2)
         # Normals face either way (meshes are seen from both sides): flip towards the viewer.
-        side = np.where(n_dot_d > 0.0, np.float32(-1.0), np.float32(1.0))
-        n_dot_l = _dot(n, to_light) * inv_dist * side
-        irradiance = cfg.diffuse * np.maximum(n_dot_l, 0.0) / (
-            1.0 + dist2 / np.float32(cfg.light_falloff_m**2))
-        rgb *= (cfg.ambient + irradiance)[:, None]
+        n_dot_l = _dot(n, to_light)
+        n_dot_l *= inv_dist
+        np.negative(n_dot_l, out=n_dot_l, where=_dot(n, d) > 0.0)
+        np.maximum(n_dot_l, 0.0, out=n_dot_l)
+        falloff = np.float32(1.0 / cfg.light_falloff_m**2)
+        shade = n_dot_l * np.float32(cfg.diffuse) / (1.0 + dist2 * falloff)
+        shade += np.float32(cfg.ambient)
+        rgb *= shade[:, None]
         glossy = np.flatnonzero(self._specular[prim] > 0.0)
         if glossy.size:
             d_g = d[glossy] / np.sqrt(_dot(d[glossy], d[glossy]))[:, None]
             h = to_light[glossy] * inv_dist[glossy, None] - d_g
             h /= np.sqrt(np.maximum(_dot(h, h), 1e-12))[:, None]
             pg = prim[glossy]
-            cos_h = np.clip(_dot(n[glossy], h) * side[glossy], 0.0, 1.0)
+            cos_h = np.abs(_dot(n[glossy], h))
+            facing = _dot(n[glossy], d_g) * _dot(n[glossy], to_light[glossy]) < 0.0
+            cos_h = np.where(facing, np.minimum(cos_h, 1.0), 0.0)
             rgb[glossy] += (self._specular[pg] * cos_h ** self._shininess[pg])[:, None]
         return rgb
 
@@ -849,7 +857,7 @@ class _Sinusoids:
         return float(np.linalg.norm(per_axis))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraTrajectory:
     """Smooth closed path (Fourier series in the lap angle phi) plus hand jitter.
 

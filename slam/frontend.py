@@ -156,6 +156,24 @@ def compute_normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
+def normals_at(points: np.ndarray, valid: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``compute_normals`` evaluated only at pixels (v, u): (N, 3) float64, 0 if undefined."""
+    H, W = valid.shape
+    inner = (v >= 1) & (v < H - 1) & (u >= 1) & (u < W - 1)
+    vc, uc = np.clip(v, 1, H - 2), np.clip(u, 1, W - 2)
+    ok = inner & valid[vc, uc] & valid[vc, uc + 1] & valid[vc, uc - 1]
+    ok &= valid[vc + 1, uc] & valid[vc - 1, uc]
+    du = points[vc, uc + 1].astype(np.float64) - points[vc, uc - 1]
+    dv = points[vc + 1, uc].astype(np.float64) - points[vc - 1, uc]
+    n = np.cross(du, dv)
+    norm = np.sqrt(np.einsum("ni,ni->n", n, n))
+    ok &= norm > 1e-12
+    n = np.where(ok[:, None], n / np.maximum(norm, 1e-12)[:, None], 0.0)
+    flip = np.einsum("ni,ni->n", n, points[vc, uc]) > 0
+    n[flip] *= -1.0
+    return n
+
+
 def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
 
@@ -247,8 +265,7 @@ class Tracker:
         the better-scoring result is kept.
         """
         c = self.config
-        normals_j = compute_normals(pred_j.points, pred_j.valid)
-        best = self.align(kf, pred_j, normals_j, T_i_j_init)
+        best = self.align(kf, pred_j, None, T_i_j_init)
         if best.ok and not c.sparse_always:
             return best
         uv, _, desc = self.sparse.detect(rgb_j, pred_j)
@@ -256,16 +273,20 @@ class Tracker:
                                           c.pnp_min_inliers)
         if T_sparse is None:
             return best
-        alt = self.align(kf, pred_j, normals_j, T_sparse)
+        alt = self.align(kf, pred_j, None, T_sparse)
         alt = TrackResult(**{**alt.__dict__, "used_sparse": True})
         if (alt.ok and not best.ok) or (alt.ok == best.ok and alt.n_inliers > best.n_inliers):
             log.debug("sparse initialiser used (%d PnP inliers)", n_pnp)
             return alt
         return best
 
-    def align(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray,
+    def align(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray | None,
               T_i_j_init: np.ndarray) -> TrackResult:
-        """Coarse-to-fine weighted Gauss-Newton from ``T_i_j_init`` (no fallback)."""
+        """Coarse-to-fine weighted Gauss-Newton from ``T_i_j_init`` (no fallback).
+
+        ``normals_j``: (H, W, 3) normals of frame j, or None to compute them at the sampled
+        pixels only.
+        """
         c = self.config
         T = np.array(T_i_j_init, dtype=np.float64)
         last = None
@@ -323,7 +344,10 @@ class Tracker:
         ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
         q = kf.pred.points[vi, ui].astype(np.float64)
         n_i = kf.normals[vi, ui].astype(np.float64)
-        n_j = normals_j[vv, uu].astype(np.float64) @ R.T
+        if normals_j is None:
+            n_j = normals_at(pred_j.points, pred_j.valid, vv, uu) @ R.T
+        else:
+            n_j = normals_j[vv, uu].astype(np.float64) @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
         cos_max = np.cos(np.radians(c.max_normal_angle_deg))
@@ -373,12 +397,18 @@ class Tracker:
 
 def _add_tangent_covariance(info: np.ndarray, n: np.ndarray, sigma: float,
                             good: np.ndarray) -> np.ndarray:
-    """``(info^-1 + sigma^2 (I - n n^T))^-1`` for rows where ``good``; others unchanged (0)."""
+    """``(info^-1 + sigma^2 (I - n n^T))^-1`` for rows where ``good``; others 0.
+
+    ``good`` is updated in place to False where an inverse is singular.
+    """
     out = np.zeros_like(info)
     if not good.any():
         return out
-    cov = np.linalg.inv(info[good] + 1e-18 * np.eye(3))
+    cov, ok1 = uweights.inv_sym3(info[good])
     nn = n[good]
     cov = cov + sigma**2 * (np.eye(3) - nn[:, :, None] * nn[:, None, :])
-    out[good] = np.linalg.inv(cov)
+    W, ok2 = uweights.inv_sym3(cov)
+    out[good] = W
+    idx = np.nonzero(good)[0]
+    good[idx[~(ok1 & ok2)]] = False
     return out

@@ -33,7 +33,7 @@ class LoopConfig:
     max_dist: float = 0.6  # metres between keyframe position estimates
     max_angle_deg: float = 40.0
     min_gap: int = 6  # keyframes between the pair
-    max_candidates: int = 3  # nearest candidates verified per new keyframe
+    max_candidates: int = 5  # nearest candidates scored by ORB matches per new keyframe
     min_matches: int = 40  # ORB cross-checked matches (appearance test)
     min_inlier_fraction: float = 0.5  # dense verification
     max_rmse: float = 0.03  # metres, dense verification
@@ -300,27 +300,32 @@ def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyfra
                                   max_angle_deg=cfg.max_angle_deg, min_gap=cfg.min_gap)
     T_w_new = graph.pose(new.kf_id)
     cands = sorted(cands, key=lambda k: pose_distance(graph.pose(k), T_w_new)[0])
-    added = 0
-    fc = tracker.config
+    # Appearance: the nearest candidates by pose, ranked by ORB matches; only the best one
+    # is verified (PnP-RANSAC then dense alignment), which bounds the cost per keyframe.
+    scored = []
     for k in cands[: cfg.max_candidates]:
-        old = keyframes[k]
-        if len(tracker.sparse.match(old.kp_desc, new.kp_desc)) < cfg.min_matches:
-            continue
-        T_init, _ = tracker.sparse.pnp(old, new.kp_uv, new.kp_desc, old.K,
-                                       fc.pnp_reprojection_px, fc.pnp_min_inliers)
-        if T_init is None:
-            continue
-        res = tracker.align(old, new.pred, new.normals, T_init)
-        if not (res.ok and res.inlier_fraction >= cfg.min_inlier_fraction
-                and res.rmse <= cfg.max_rmse):
-            continue
-        graph.add_constraint(Constraint(i=k, j=new.kf_id, T_i_j=res.T_i_j, info=res.info,
-                                        corr=res.corr, kind="loop",
-                                        inlier_fraction=res.inlier_fraction))
-        added += 1
-        event(frame, "loop", f"loop closure keyframe {new.kf_id} -> {k} "
-                             f"({res.n_inliers} inliers, rmse {res.rmse * 100:.1f} cm)")
-    return added
+        n_matches = len(tracker.sparse.match(keyframes[k].kp_desc, new.kp_desc))
+        if n_matches >= cfg.min_matches:
+            scored.append((n_matches, k))
+    if not scored:
+        return 0
+    fc = tracker.config
+    _, k = max(scored)
+    old = keyframes[k]
+    T_init, _ = tracker.sparse.pnp(old, new.kp_uv, new.kp_desc, old.K,
+                                   fc.pnp_reprojection_px, fc.pnp_min_inliers)
+    if T_init is None:
+        return 0
+    res = tracker.align(old, new.pred, new.normals, T_init)
+    if not (res.ok and res.inlier_fraction >= cfg.min_inlier_fraction
+            and res.rmse <= cfg.max_rmse):
+        return 0
+    graph.add_constraint(Constraint(i=k, j=new.kf_id, T_i_j=res.T_i_j, info=res.info,
+                                    corr=res.corr, kind="loop",
+                                    inlier_fraction=res.inlier_fraction))
+    event(frame, "loop", f"loop closure keyframe {new.kf_id} -> {k} "
+                         f"({res.n_inliers} inliers, rmse {res.rmse * 100:.1f} cm)")
+    return 1
 
 
 def with_scheme(config: PipelineConfig, scheme: str) -> PipelineConfig:

@@ -49,6 +49,10 @@ class SensorPredictorConfig:
     max_depth: float = 6.0  # metres
     sigma_px: float = 0.5  # lateral std of the depth image in pixels
     edge_threshold: float = 0.0  # metres; >0 drops pixels whose 4-neighbour depth jump exceeds it
+    # Materialise the per-pixel noise-model covariance in Prediction.cov. Off by default: the
+    # `sensor` weighting scheme evaluates the same model at the matched points only, which
+    # is ~10 ms/frame cheaper at 320x240; turn on for schemes that read `cov`.
+    covariance: bool = False
 
 
 class SensorPredictor:
@@ -56,8 +60,13 @@ class SensorPredictor:
 
     name = "sensor"
 
-    def __init__(self, config: SensorPredictorConfig | None = None):
-        self.config = config or SensorPredictorConfig()
+    def __init__(self, config: SensorPredictorConfig | None = None, **options):
+        if config is not None and options:
+            raise PredictorError("sensor predictor: pass either config or keyword options")
+        try:
+            self.config = config or SensorPredictorConfig(**options)
+        except TypeError as exc:
+            raise PredictorError(f"sensor predictor: {exc}") from None
 
     def predict(self, frame: Frame) -> Prediction:
         """Prediction of ``frame`` at its own resolution (points float32, cov m^2)."""
@@ -89,11 +98,13 @@ def _sensor_predict(self: SensorPredictor, frame: Frame) -> Prediction:
         jump[1:, :] = np.maximum(jump[1:, :], np.abs(np.diff(depth, axis=0)))
         jump[:-1, :] = np.maximum(jump[:-1, :], np.abs(np.diff(depth, axis=0)))
         valid &= jump < cfg.edge_threshold
-    cov = np.zeros(depth.shape + (3, 3), dtype=np.float32)
-    if valid.any():
-        cov[valid] = sensor_covariance(
-            points[valid].astype(np.float64), f=float(frame.K[0, 0]), sigma_px=cfg.sigma_px
-        ).astype(np.float32)
+    cov = None
+    if cfg.covariance:
+        cov = np.zeros(depth.shape + (3, 3), dtype=np.float32)
+        if valid.any():
+            cov[valid] = sensor_covariance(
+                points[valid].astype(np.float64), f=float(frame.K[0, 0]), sigma_px=cfg.sigma_px
+            ).astype(np.float32)
     return Prediction(points=points, valid=valid, cov=cov, source=self.name)
 
 

@@ -24,6 +24,7 @@ from benchmarks.peers import (
     o3d_rgbd_hybrid_kf,
     rgbd_odometry,
     run_peer,
+    track,
 )
 from datasets.frame import Frame
 from slam.geometry import pose_distance, se3_exp, se3_inv, transform, unproject
@@ -186,6 +187,84 @@ def test_step_gate_rejects_large_steps(room_frames):
     traj = o3d_rgbd_hybrid(room_frames, max_step_translation=1e-4)
     assert traj.failures == len(room_frames) - 1
     np.testing.assert_allclose(traj.T_w_c, np.broadcast_to(np.eye(4), traj.T_w_c.shape))
+
+
+# ------------------------------------------------------------------ tracker (oracle)
+
+
+class Oracle:
+    """A registration that knows the truth: frames carry their pose in ``T_w_c``.
+
+    ``register`` answers ``inv(T_w_target) T_w_source`` and records its calls; pairs in
+    ``fail`` (source index, target index) report failure."""
+
+    def __init__(self, fail=()):
+        self.fail = set(fail)
+        self.calls: list[tuple[int, int, np.ndarray]] = []
+
+    def prepare(self, frame):
+        return frame.index, frame.T_w_c
+
+    def register(self, source, target, init):
+        self.calls.append((source[0], target[0], np.array(init)))
+        if (source[0], target[0]) in self.fail:
+            return False, np.eye(4)
+        return True, se3_inv(target[1]) @ source[1]
+
+
+def _oracle_frames(n: int, seed: int = 0) -> tuple[list[Frame], np.ndarray]:
+    """Frames (4x4 pixels, content unused) with large random steps (up to 40 deg, 0.4 m)
+    so composition order and inversion errors are far above float noise."""
+    rng = np.random.default_rng(seed)
+    T = [_pose(*rng.uniform(-40, 40, 3), *rng.uniform(-1, 1, 3))]
+    for _ in range(n - 1):
+        T.append(T[-1] @ _pose(*rng.uniform(-40, 40, 3), *rng.uniform(-0.4, 0.4, 3)))
+    frames = [
+        Frame(index=k, timestamp=float(k), rgb=np.zeros((4, 4, 3), np.uint8),
+              depth=np.ones((4, 4), np.float32), K=np.diag([2.0, 2.0, 1.0]), T_w_c=T[k])
+        for k in range(n)
+    ]  # fmt: skip
+    return frames, np.stack(T)
+
+
+UNGATED = dict(max_step_translation=100.0, max_step_rotation_deg=180.0)
+
+
+def test_track_composes_T_w_r_times_T_r_k_and_guesses_constant_velocity():
+    frames, G = _oracle_frames(6)
+    oracle = Oracle()
+    traj = track(frames, make_registration=lambda _intrinsic: oracle, **UNGATED)
+    assert traj.failures == 0 and traj.keyframes.tolist() == list(range(6))
+    expected = se3_inv(G[0]) @ G
+    np.testing.assert_allclose(traj.T_w_c, expected, atol=1e-9)
+    for src, tgt, init in oracle.calls:
+        assert tgt == src - 1
+        # Frame to frame, the guess of T_{k-1}_k is the previous step T_{k-2}_{k-1}.
+        prev_step = np.eye(4) if src == 1 else se3_inv(G[src - 2]) @ G[src - 1]
+        np.testing.assert_allclose(init, prev_step, atol=1e-9)
+
+
+def test_track_promotes_last_tracked_frame_when_the_keyframe_fails():
+    frames, G = _oracle_frames(5, seed=1)
+    oracle = Oracle(fail={(3, 0), (4, 0)})
+    traj = track(
+        frames, make_registration=lambda _i: oracle, new_keyframe=lambda _T: False, **UNGATED
+    )
+    assert traj.failures == 0
+    assert traj.keyframes.tolist() == [0, 2]  # frame 2 took over when (3, 0) failed
+    assert [(s, t) for s, t, _ in oracle.calls] == [(1, 0), (2, 0), (3, 0), (3, 2), (4, 2)]
+    np.testing.assert_allclose(traj.T_w_c, se3_inv(G[0]) @ G, atol=1e-9)
+    # The guess handed to the keyframe registration is expressed in the keyframe: for
+    # frame 2 against 0 it is T_0_1 @ T_0_1 (constant velocity from frame 1).
+    T_0_1 = se3_inv(G[0]) @ G[1]
+    np.testing.assert_allclose(oracle.calls[1][2], T_0_1 @ T_0_1, atol=1e-9)
+
+
+def test_track_gates_steps_and_counts_failures():
+    frames, G = _oracle_frames(4, seed=2)
+    traj = track(frames, make_registration=lambda _i: Oracle(), max_step_rotation_deg=1.0)
+    assert traj.failures == 3  # every 1-40 deg step exceeds 1 deg
+    np.testing.assert_allclose(traj.T_w_c, np.broadcast_to(np.eye(4), (4, 4, 4)))
 
 
 # ------------------------------------------------------------------------ errors
