@@ -90,7 +90,8 @@ class SyntheticConfig:
         png_compression: cv2 PNG compression level 0-9 (1: fast, files ~1.3x larger).
         write_threads: background threads writing PNGs (0: write in the calling thread).
         parallel_depth: render each frame's depth view in a worker thread while the
-            colour view renders in the caller (Open3D and numpy release the GIL).
+            colour view renders in the caller (Open3D and numpy release the GIL); helps
+            with idle cores, hurts on a busy 2-core machine (Open3D already threads).
         scene, trajectory, sensor, render: the parts' own configurations.
     """
 
@@ -103,8 +104,8 @@ class SyntheticConfig:
     gt_rate_hz: float = 100.0
     sensor_noise: bool = True
     png_compression: int = 1
-    write_threads: int = 2
-    parallel_depth: bool = True
+    write_threads: int = 1
+    parallel_depth: bool = False
     scene: SceneConfig = field(default_factory=SceneConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     sensor: KinectConfig = field(default_factory=KinectConfig)

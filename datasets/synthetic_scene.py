@@ -533,6 +533,7 @@ class RenderConfig:
     diffuse: float = 0.85
     light_falloff_m: float = 4.0  # irradiance ~ 1 / (1 + (d / falloff)^2)
     image_noise_sigma: float = 2.0  # 8-bit levels per channel (zero-mean, see render_rgb)
+    cast_threads: int = 0  # Open3D threads per ray cast; 0: all cores
 
 
 @dataclass(frozen=True)
@@ -552,7 +553,7 @@ class _Hits:
     """First hits of one cast, flattened over pixels (N = H W)."""
 
     origin: np.ndarray  # (3,) float32 world
-    dirs: np.ndarray  # (N, 3) float32 world ray directions (camera z component 1)
+    dirs: np.ndarray  # (N, 3) float32 world ray directions (camera z component 1), a view
     t: np.ndarray  # (N,) float32, ray parameter = depth; inf: no hit
     prim: np.ndarray  # (N,) int64 primitive index; n_primitives: no hit
     normal: np.ndarray  # (N, 3) float32 world triangle normals (either orientation)
@@ -607,39 +608,45 @@ class SceneRenderer:
         self._glossy = np.array([s.glossy for s in specs], bool)
         self._transparent = np.array([s.transparent for s in specs], bool)
         self._light = np.asarray(room.light_position, dtype=np.float32)
-        self._dirs_cache: dict[tuple, np.ndarray] = {}
 
     # -- rays
 
-    def _camera_dirs(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
-        """(H W, 3) float32 camera-frame directions ``K^-1 [u, v, 1]`` (z component 1)."""
-        key = (int(width), int(height), *np.asarray(K, dtype=np.float64).ravel().tolist())
-        dirs = self._dirs_cache.get(key)
-        if dirs is None:
-            u, v = np.meshgrid(np.arange(width, dtype=np.float64),
-                               np.arange(height, dtype=np.float64))
-            pix = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
-            dirs = (pix @ np.linalg.inv(K).T).astype(np.float32)
-            self._dirs_cache = {key: dirs}  # one resolution at a time
-        return dirs
-
     @staticmethod
-    def _cast(scene, origin: np.ndarray, dirs: np.ndarray):
+    def _world_rays(T_w_c: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(H W, 6) float32 rays [origin, direction] of the pixels (u, v), row-major.
+
+        The direction is ``R_w_c K^-1 [u, v, 1]`` (camera z component 1). With zero skew
+        ``K^-1 [u, v, 1] = [x(u), y(v), 1]``, so the world direction is the broadcast sum
+        ``x(u) r_x + y(v) r_y + r_z`` of the rotation's columns: one pass, no matmul.
+        """
+        K = np.asarray(K, dtype=np.float64)
+        if K[0, 1] != 0.0:
+            raise DatasetError(f"the renderer needs zero-skew intrinsics, got K[0, 1] = {K[0, 1]}")
+        R = np.asarray(T_w_c, dtype=np.float64)[:3, :3]
+        x = (np.arange(width) - K[0, 2]) / K[0, 0]
+        y = (np.arange(height) - K[1, 2]) / K[1, 1]
+        rays = np.empty((height, width, 6), np.float32)
+        rays[..., :3] = np.asarray(T_w_c, dtype=np.float64)[:3, 3]
+        np.add((x[:, None] * R[:, 0]).astype(np.float32)[None],
+               (y[:, None] * R[:, 1] + R[:, 2]).astype(np.float32)[:, None], out=rays[..., 3:])
+        return rays.reshape(-1, 6)
+
+    def _cast(self, scene, origin: np.ndarray, dirs: np.ndarray):
         rays = np.empty((dirs.shape[0], 6), np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = dirs
-        hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        return self._cast_rays(scene, rays)
+
+    def _cast_rays(self, scene, rays: np.ndarray):
+        hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays),
+                              nthreads=self.config.cast_threads)
         return hit["t_hit"].numpy(), hit["geometry_ids"].numpy(), hit["primitive_normals"].numpy()
 
     def _first_hits(self, T_w_c: np.ndarray, K: np.ndarray, width: int, height: int) -> _Hits:
-        T_w_c = np.asarray(T_w_c, dtype=np.float64)
-        # einsum, not a BLAS matmul: OpenBLAS threads fight Open3D's thread pool.
-        dirs = np.einsum("nj,ij->ni", self._camera_dirs(K, width, height),
-                         T_w_c[:3, :3].astype(np.float32))
-        origin = T_w_c[:3, 3].astype(np.float32)
-        t, gid, normal = self._cast(self._scene, origin, dirs)
+        rays = self._world_rays(T_w_c, K, width, height)
+        t, gid, normal = self._cast_rays(self._scene, rays)
         prim = np.minimum(gid, len(self.room.primitives)).astype(np.int64)
-        return _Hits(origin, dirs, t, prim, normal)
+        return _Hits(rays[0, :3].copy(), rays[:, 3:], t, prim, normal)
 
     def _behind(self, hits: _Hits, index: np.ndarray):
         """First opaque hit (t, prim, normal) of the rays ``index``."""
@@ -763,7 +770,8 @@ class SceneRenderer:
         rays[:, :3] = projector
         rays[:, 3:] = hits.dirs[index] * t_behind[index, None] + (hits.origin - projector)
         blocked = self._opaque.test_occlusions(
-            o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=0.998
+            o3d.core.Tensor.from_numpy(rays), tnear=0.0, tfar=0.998,
+            nthreads=self.config.cast_threads,
         ).numpy()
         if all_hit:
             lit = ~blocked

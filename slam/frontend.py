@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from slam.geometry import orthonormalize, se3_exp, se3_inv, skew
+from slam.geometry import orthonormalize, pose_distance, se3_exp, se3_inv, skew
 from slam.types import Correspondences
 from uncertainty import weights as uweights
 from uncertainty.errors import UnknownNameError
@@ -55,7 +55,7 @@ class FrontendConfig:
         TrackingLevel(stride=4, max_dist=0.08, iterations=6),
         TrackingLevel(stride=2, max_dist=0.04, iterations=4),
     )
-    max_normal_angle_deg: float = 40.0  # association gate on normal compatibility
+    max_normal_angle_deg: float = 60.0  # association gate on normal compatibility
     tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
     robust: str = "huber"  # "huber" | "cauchy" | "none": IRLS on the whitened residual norm
     robust_k: float = 1.345  # in units of the robust (MAD) scale of the whitened norms
@@ -72,7 +72,9 @@ class FrontendConfig:
     orb_features: int = 800
     pnp_reprojection_px: float = 3.0
     pnp_min_inliers: int = 25
-    sparse_always: bool = False  # run the sparse initialiser on every frame, not only on failure
+    sparse: str = "auto"  # "auto" | "always" (dense from both starts) | "off"
+    sparse_disagreement_m: float = 0.005  # sparse vs dense poses further apart: try both
+    sparse_disagreement_deg: float = 0.5
 
 
 @dataclass
@@ -128,12 +130,16 @@ class TrackResult:
     used_sparse: bool = False
 
 
-def compute_normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def compute_normals(points: np.ndarray, valid: np.ndarray, r: int = 2) -> np.ndarray:
     """Per-pixel normals of an organised pointmap by central-difference cross products.
+
+    Differences span +-``r`` pixels: a one-pixel baseline makes normals of noisy depth
+    (Kinect axial noise of millimetres to centimetres) too noisy for a compatibility test.
 
     Args:
         points: (H, W, 3) camera-frame points (metres).
         valid: (H, W) bool.
+        r: half baseline in pixels.
     Returns:
         (H, W, 3) float32 unit normals oriented towards the camera (n . p < 0), zeros where
         a neighbour is missing.
@@ -141,11 +147,12 @@ def compute_normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
     P = points.astype(np.float32)
     du = np.zeros_like(P)
     dv = np.zeros_like(P)
-    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
-    dv[1:-1, :] = P[2:, :] - P[:-2, :]
+    du[:, r:-r] = P[:, 2 * r:] - P[:, :-2 * r]
+    dv[r:-r, :] = P[2 * r:, :] - P[:-2 * r, :]
     ok = np.zeros_like(valid)
-    ok[1:-1, 1:-1] = (
-        valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    ok[r:-r, r:-r] = (
+        valid[r:-r, r:-r] & valid[r:-r, 2 * r:] & valid[r:-r, :-2 * r]
+        & valid[2 * r:, r:-r] & valid[:-2 * r, r:-r]
     )
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=-1)
@@ -156,15 +163,16 @@ def compute_normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return n.astype(np.float32)
 
 
-def normals_at(points: np.ndarray, valid: np.ndarray, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+def normals_at(points: np.ndarray, valid: np.ndarray, v: np.ndarray, u: np.ndarray,
+               r: int = 2) -> np.ndarray:
     """``compute_normals`` evaluated only at pixels (v, u): (N, 3) float64, 0 if undefined."""
     H, W = valid.shape
-    inner = (v >= 1) & (v < H - 1) & (u >= 1) & (u < W - 1)
-    vc, uc = np.clip(v, 1, H - 2), np.clip(u, 1, W - 2)
-    ok = inner & valid[vc, uc] & valid[vc, uc + 1] & valid[vc, uc - 1]
-    ok &= valid[vc + 1, uc] & valid[vc - 1, uc]
-    du = points[vc, uc + 1].astype(np.float64) - points[vc, uc - 1]
-    dv = points[vc + 1, uc].astype(np.float64) - points[vc - 1, uc]
+    inner = (v >= r) & (v < H - r) & (u >= r) & (u < W - r)
+    vc, uc = np.clip(v, r, H - 1 - r), np.clip(u, r, W - 1 - r)
+    ok = inner & valid[vc, uc] & valid[vc, uc + r] & valid[vc, uc - r]
+    ok &= valid[vc + r, uc] & valid[vc - r, uc]
+    du = points[vc, uc + r].astype(np.float64) - points[vc, uc - r]
+    dv = points[vc + r, uc].astype(np.float64) - points[vc - r, uc]
     n = np.cross(du, dv)
     norm = np.sqrt(np.einsum("ni,ni->n", n, n))
     ok &= norm > 1e-12
@@ -260,23 +268,30 @@ class Tracker:
               T_i_j_init: np.ndarray) -> TrackResult:
         """Align frame j (``pred_j``, ``rgb_j``) to keyframe ``kf`` from ``T_i_j_init``.
 
-        Tries the dense alignment from the motion-model guess; when it fails the quality
-        tests (or ``sparse_always``), the ORB/PnP initialiser proposes another start and
-        the better-scoring result is kept.
+        The ORB/PnP-RANSAC initialiser runs on every frame (``sparse`` = "auto"); when its
+        pose disagrees with the motion-model guess by more than ``sparse_disagreement_*``
+        (a large or unexpected motion), or the dense result fails the quality tests, the dense
+        alignment also runs from the sparse pose and the result with more inliers at the
+        finest level wins. Projective ICP has local minima for motions of a few degrees, and
+        those minima look plausible by residual alone; the inlier count separates them.
         """
         c = self.config
-        best = self.align(kf, pred_j, None, T_i_j_init)
-        if best.ok and not c.sparse_always:
-            return best
-        uv, _, desc = self.sparse.detect(rgb_j, pred_j)
-        T_sparse, n_pnp = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
+        T_sparse = None
+        if c.sparse != "off":
+            uv, _, desc = self.sparse.detect(rgb_j, pred_j)
+            T_sparse, _ = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
                                           c.pnp_min_inliers)
+        best = self.align(kf, pred_j, None, T_i_j_init)
         if T_sparse is None:
+            return best
+        dt, dr = pose_distance(T_sparse, best.T_i_j)
+        disagree = (dt > c.sparse_disagreement_m
+                    or np.degrees(dr) > c.sparse_disagreement_deg)
+        if best.ok and not disagree and c.sparse != "always":
             return best
         alt = self.align(kf, pred_j, None, T_sparse)
         alt = TrackResult(**{**alt.__dict__, "used_sparse": True})
         if (alt.ok and not best.ok) or (alt.ok == best.ok and alt.n_inliers > best.n_inliers):
-            log.debug("sparse initialiser used (%d PnP inliers)", n_pnp)
             return alt
         return best
 
