@@ -50,10 +50,11 @@ class TrackingLevel:
 class FrontendConfig:
     scheme: str = "sensor"  # weighting scheme name, see uncertainty.weights.SCHEMES
     scheme_options: tuple[tuple[str, object], ...] = ()  # extra keyword options of the scheme
+    # Iteration caps; a level stops early once the update is below ``convergence_eps``.
     levels: tuple[TrackingLevel, ...] = (
-        TrackingLevel(stride=8, max_dist=0.20, iterations=8),
-        TrackingLevel(stride=4, max_dist=0.08, iterations=6),
-        TrackingLevel(stride=2, max_dist=0.04, iterations=4),
+        TrackingLevel(stride=8, max_dist=0.20, iterations=15),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=10),
+        TrackingLevel(stride=2, max_dist=0.04, iterations=3),
     )
     max_normal_angle_deg: float = 60.0  # association gate on normal compatibility
     tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
@@ -63,7 +64,7 @@ class FrontendConfig:
     min_inliers: int = 150  # fewer associated inliers means tracking failure
     min_inlier_fraction: float = 0.35  # of the valid samples at the finest level
     max_condition: float = 1e7  # of the 6x6 Hessian (translation part scaled to metres)
-    convergence_eps: float = 1e-6  # stop a level when ||xi|| falls below this
+    convergence_eps: float = 1e-5  # stop a level when ||xi|| (rad, m) falls below this
     # keyframe selection
     kf_min_overlap: float = 0.70  # new keyframe when the inlier fraction drops below this
     kf_max_translation: float = 0.15  # metres
@@ -305,9 +306,13 @@ class Tracker:
         c = self.config
         T = np.array(T_i_j_init, dtype=np.float64)
         last = None
+        cache: dict[int, dict | None] = {}
         for level in c.levels:
+            if level.stride not in cache:
+                cache[level.stride] = self._samples(pred_j, normals_j, level)
             for _ in range(level.iterations):
-                system = self._linearise(kf, pred_j, normals_j, T, level)
+                system = self._linearise(kf, pred_j, normals_j, T, level,
+                                         samples=cache[level.stride])
                 if system is None:
                     break
                 H, b = system["H"], system["b"]
@@ -318,7 +323,8 @@ class Tracker:
                 T = orthonormalize(T @ se3_exp(xi))
                 if np.linalg.norm(xi) < c.convergence_eps:
                     break
-        last = self._linearise(kf, pred_j, normals_j, T, c.levels[-1], keep_corr=True)
+        last = self._linearise(kf, pred_j, normals_j, T, c.levels[-1], keep_corr=True,
+                               samples=cache.get(c.levels[-1].stride))
         if last is None:
             return TrackResult(T_i_j=T, info=np.zeros((6, 6)), corr=None, n_inliers=0,
                                inlier_fraction=0.0, condition=np.inf, rmse=np.inf, ok=False)
@@ -333,8 +339,9 @@ class Tracker:
                            inlier_fraction=frac, condition=condition, rmse=float(last["rmse"]),
                            ok=bool(ok))
 
-    def _linearise(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray,
-                   T_i_j: np.ndarray, level: TrackingLevel, keep_corr: bool = False):
+    def _samples(self, pred_j: Prediction, normals_j: np.ndarray | None,
+                 level: TrackingLevel) -> dict | None:
+        """Frame-j data of one pyramid level: fixed over its iterations, computed once."""
         c = self.config
         Hh, Ww = pred_j.valid.shape
         s = level.stride
@@ -342,10 +349,26 @@ class Tracker:
         vv, uu = vv.ravel(), uu.ravel()
         sel = pred_j.valid[vv, uu] & (pred_j.points[vv, uu, 2] > c.min_depth)
         vv, uu = vv[sel], uu[sel]
-        n_samples = len(vv)
-        if n_samples < 6:
+        if len(vv) < 6:
             return None
-        p = pred_j.points[vv, uu].astype(np.float64)
+        if normals_j is None:
+            n = normals_at(pred_j.points, pred_j.valid, vv, uu)
+        else:
+            n = normals_j[vv, uu].astype(np.float64)
+        has_n = np.abs(n).sum(1) > 0
+        return {"v": vv, "u": uu, "p": pred_j.points[vv, uu].astype(np.float64), "n": n,
+                "has_n": has_n, "fields": pred_j.sample(vv, uu)}
+
+    def _linearise(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray | None,
+                   T_i_j: np.ndarray, level: TrackingLevel, keep_corr: bool = False,
+                   samples: dict | None = None):
+        c = self.config
+        if samples is None:
+            samples = self._samples(pred_j, normals_j, level)
+        if samples is None:
+            return None
+        p = samples["p"]
+        n_samples = len(p)
         R, t = T_i_j[:3, :3], T_i_j[:3, 3]
         y = p @ R.T + t
         K = kf.K
@@ -359,20 +382,17 @@ class Tracker:
         ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
         q = kf.pred.points[vi, ui].astype(np.float64)
         n_i = kf.normals[vi, ui].astype(np.float64)
-        if normals_j is None:
-            n_j = normals_at(pred_j.points, pred_j.valid, vv, uu) @ R.T
-        else:
-            n_j = normals_j[vv, uu].astype(np.float64) @ R.T
+        n_j = samples["n"] @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
         cos_max = np.cos(np.radians(c.max_normal_angle_deg))
-        has_n = (np.abs(n_i).sum(1) > 0) & (np.abs(n_j).sum(1) > 0)
+        has_n = (np.abs(n_i).sum(1) > 0) & samples["has_n"]
         m = inside & kf.pred.valid[vi, ui] & (dist < level.max_dist) & has_n
         m &= (n_i * n_j).sum(1) > cos_max
         if m.sum() < 6:
             return None
         idx = np.nonzero(m)[0]
-        pred_p = pred_j.sample(vv[idx], uu[idx])
+        pred_p = {k: f[idx] for k, f in samples["fields"].items()}
         pred_q = kf.pred.sample(vi[idx], ui[idx])
         res = uweights.compute(c.scheme, R, pred_p, pred_q, residual=r[idx],
                                **dict(c.scheme_options))
@@ -384,7 +404,8 @@ class Tracker:
         if len(idx) < 6:
             return None
         # IRLS on the whitened (Mahalanobis) residual norm with a robust MAD scale.
-        e = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r_in, W, r_in), 0.0))
+        Wr = (W @ r_in[:, :, None])[:, :, 0]
+        e = np.sqrt(np.maximum(np.sum(r_in * Wr, axis=1), 0.0))
         if c.robust != "none":
             scale = 1.4826 * np.median(e) + 1e-12
             k = c.robust_k * scale
@@ -395,13 +416,15 @@ class Tracker:
             else:
                 raise ValueError(f"unknown robust kernel {c.robust!r}; valid: huber, cauchy, none")
             W = W * w_rob[:, None, None]
+            Wr = Wr * w_rob[:, None]
         # J = R [-[p]x, I];  H = sum J^T W J,  b = sum J^T W r
         J = np.empty((len(idx), 3, 6))
         J[:, :, :3] = -R @ skew(p_in)
         J[:, :, 3:] = R
         WJ = W @ J
-        H = np.einsum("nki,nkj->ij", J, WJ)
-        b = np.einsum("nki,nk->i", WJ, r_in)
+        J2 = J.reshape(-1, 6)
+        H = J2.T @ WJ.reshape(-1, 6)
+        b = J2.T @ Wr.reshape(-1)
         out = {"H": H, "b": b, "n_inliers": len(idx), "inlier_fraction": len(idx) / n_samples,
                "rmse": float(np.sqrt(np.mean(np.sum(r_in**2, axis=1))))}
         if keep_corr:

@@ -31,3 +31,24 @@ def rpy_dir(data_root) -> Path:
     if not path.is_dir():
         pytest.skip(f"fr1_rpy subset not found at {path} (set {DATA_ENV})")
     return path
+
+
+@pytest.fixture(scope="session")
+def synthetic_small(tmp_path_factory) -> Path:
+    """A 40-frame synthetic TUM folder at 320x240 with the Kinect noise model (seed 21)."""
+    from datasets.synthetic import SyntheticConfig, generate_sequence
+
+    out = tmp_path_factory.mktemp("synthetic") / "seq"
+    generate_sequence(out, frames=40, seed=21, config=SyntheticConfig(width=320, height=240))
+    return out
+
+
+@pytest.fixture(scope="session")
+def synthetic_clean(tmp_path_factory) -> Path:
+    """A 12-frame synthetic TUM folder at 320x240 whose depth is the ground truth (seed 5)."""
+    from datasets.synthetic import SyntheticConfig, generate_sequence
+
+    out = tmp_path_factory.mktemp("synthetic_clean") / "seq"
+    generate_sequence(out, frames=12, seed=5,
+                      config=SyntheticConfig(width=320, height=240, sensor_noise=False))
+    return out

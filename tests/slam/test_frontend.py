@@ -1,0 +1,128 @@
+"""Frontend: weighted projective ICP against known synthetic motion, Jacobians, outliers."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from datasets.tum import TumSequence, interpolate_poses
+from slam.frontend import FrontendConfig, Tracker, compute_normals, normals_at
+from slam.geometry import pose_distance, se3_exp, se3_inv, skew, transform
+from uncertainty.errors import UnknownNameError
+from uncertainty.prediction import Prediction
+from uncertainty.predictors import make_predictor
+
+
+def _pair_setup(folder, k):
+    seq = TumSequence(folder)
+    P, ok = interpolate_poses(*seq.groundtruth, seq.depth_timestamps)
+    assert ok.all()
+    a, b = seq[0], seq[k]
+    return a, b, se3_inv(P[0]) @ P[k]
+
+
+@pytest.mark.parametrize("scheme", ["uniform", "sensor"])
+@pytest.mark.parametrize("k", [2, 4, 6])
+def test_recovers_known_motion_noise_free(synthetic_clean, scheme, k):
+    a, b, T_gt = _pair_setup(synthetic_clean, k)
+    pred = make_predictor("sensor")
+    tracker = Tracker(FrontendConfig(scheme=scheme))
+    kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pred.predict(a), a.K)
+    res = tracker.track(kf, pred.predict(b), b.rgb, np.eye(4))  # from identity: no prior
+    dt, dr = pose_distance(T_gt, res.T_i_j)
+    motion_t, motion_r = pose_distance(np.eye(4), T_gt)
+    assert motion_t > 0.02 and np.degrees(motion_r) > 1.0  # a motion worth recovering
+    assert res.ok
+    # From identity the basin is limited by the ORB/PnP initialiser (~0.2 deg here).
+    assert dt < 5e-3 and np.degrees(dr) < 0.35, (dt, np.degrees(dr))
+    # From a nearby start: the optimum of projective association at 320x240 (the nearest-pixel
+    # pairing leaves a bias of a few millimetres even on noise-free depth).
+    near = T_gt @ se3_exp(np.r_[0.005, -0.005, 0.005, 0.01, 0.0, -0.01])
+    res = tracker.align(kf, pred.predict(b), None, near)
+    dt, dr = pose_distance(T_gt, res.T_i_j)
+    assert dt < 4e-3 and np.degrees(dr) < 0.15, (dt, np.degrees(dr))
+
+
+@pytest.mark.parametrize("scheme", ["uniform", "sensor"])
+def test_recovers_known_motion_with_sensor_noise(synthetic_small, scheme):
+    a, b, T_gt = _pair_setup(synthetic_small, 4)
+    pred = make_predictor("sensor")
+    tracker = Tracker(FrontendConfig(scheme=scheme))
+    kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pred.predict(a), a.K)
+    res = tracker.track(kf, pred.predict(b), b.rgb, np.eye(4))
+    dt, dr = pose_distance(T_gt, res.T_i_j)
+    assert res.ok
+    assert dt < 1e-2 and np.degrees(dr) < 0.25, (dt, np.degrees(dr))
+    # The returned information is the Gauss-Newton Hessian: symmetric positive definite.
+    assert np.allclose(res.info, res.info.T)
+    assert np.linalg.eigvalsh(res.info).min() > 0
+    assert res.corr is not None and len(res.corr) == res.n_inliers
+
+
+def test_point_jacobian_matches_central_differences():
+    """d r / d xi = R [-[p]x, I] for r = T exp(xi) p - q with GTSAM's [omega, v] order."""
+    rng = np.random.default_rng(0)
+    T = se3_exp(rng.normal(size=6) * 0.3)
+    p = rng.normal(size=3)
+    J = np.hstack([-T[:3, :3] @ skew(p), T[:3, :3]])
+    eps = 1e-6
+    J_num = np.zeros((3, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        J_num[:, k] = (transform(T @ se3_exp(d), p) - transform(T @ se3_exp(-d), p)) / (2 * eps)
+    np.testing.assert_allclose(J, J_num, atol=1e-8)
+
+
+def test_normals_at_samples_equal_dense_normals(synthetic_small):
+    seq = TumSequence(synthetic_small)
+    pred = make_predictor("sensor").predict(seq[0])
+    dense = compute_normals(pred.points, pred.valid)
+    rng = np.random.default_rng(1)
+    v, u = rng.integers(0, 240, 500), rng.integers(0, 320, 500)
+    np.testing.assert_allclose(normals_at(pred.points, pred.valid, v, u), dense[v, u], atol=1e-5)
+    n = dense[pred.valid & (np.abs(dense).sum(-1) > 0)]
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
+    # Oriented towards the camera.
+    assert (np.einsum("ni,ni->n", n, pred.points[pred.valid & (np.abs(dense).sum(-1) > 0)]) <= 0).all()
+
+
+def _with_niw(pred: Prediction, kappa: np.ndarray, sigma: float = 0.01) -> Prediction:
+    H, W = pred.valid.shape
+    L = np.zeros((H, W, 3, 3), np.float32)
+    L[..., 0, 0] = L[..., 1, 1] = L[..., 2, 2] = sigma
+    return dataclasses.replace(pred, kappa=kappa.astype(np.float32),
+                               nu=np.full((H, W), 8.0, np.float32), L=L, source="test")
+
+
+def test_uncertainty_aware_scheme_beats_uniform_with_injected_outliers(synthetic_clean):
+    """30% of frame j's points carry a systematic +3% depth error (a few cm along the viewing
+    ray, like a biased depth predictor) that the prediction flags with
+    low evidence (small kappa: high epistemic variance). Uniform weighting absorbs the bias
+    into the pose; the NIW schemes down-weight exactly those points."""
+    a, b, T_gt = _pair_setup(synthetic_clean, 3)
+    sensor = make_predictor("sensor")
+    pa, pb = sensor.predict(a), sensor.predict(b)
+    rng = np.random.default_rng(3)
+    bad = rng.random(pb.valid.shape) < 0.3
+    points = pb.points.copy()
+    points[bad] *= np.float32(1.03)
+    kappa_b = np.where(bad, 1e-3, 1e3)
+    pb = _with_niw(dataclasses.replace(pb, points=points), kappa_b)
+    pa = _with_niw(pa, np.full(pa.valid.shape, 1e3))
+    errors = {}
+    for scheme in ("uniform", "niw_epi", "niw_full"):
+        tracker = Tracker(FrontendConfig(scheme=scheme, robust="none", sparse="off"))
+        kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pa, a.K)
+        res = tracker.track(kf, pb, b.rgb, T_gt @ se3_exp(np.r_[0.01, 0, 0, 0.01, 0, 0]))
+        errors[scheme] = pose_distance(T_gt, res.T_i_j)[0]
+    assert errors["uniform"] > 3e-3, errors  # the bias really hurts uniform weighting
+    assert errors["niw_epi"] < 0.3 * errors["uniform"], errors
+    assert errors["niw_full"] < 0.3 * errors["uniform"], errors
+
+
+def test_unknown_scheme_lists_valid_names():
+    with pytest.raises(UnknownNameError, match="valid:.*niw_epi.*uniform"):
+        Tracker(FrontendConfig(scheme="no_such_scheme"))
