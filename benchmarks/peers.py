@@ -98,8 +98,10 @@ def _check_int_tuple(obj: object, name: str) -> None:
 class _Common:
     depth_min: float = 0.0  # m; nearer depth is treated as missing
     depth_max: float = 4.0  # m; farther depth is treated as missing (Open3D's depth_trunc)
-    max_step_translation: float = 0.3  # m per frame; a larger estimated step is a failure
-    max_step_rotation_deg: float = 30.0  # deg per frame; a larger estimated step is a failure
+    # A larger estimated step between consecutive frames is a failure (hand-held at 30 Hz:
+    # 3 m/s, 450 deg/s; TUM fr1 peaks near 1 m/s and 150 deg/s).
+    max_step_translation: float = 0.1  # m per frame
+    max_step_rotation_deg: float = 15.0  # deg per frame
 
     def __post_init__(self) -> None:
         _check_positive(self, ("depth_min",), allow_zero=True)
@@ -176,7 +178,7 @@ class ColoredIcpConfig(_Common):
     normal_max_nn: int = 30
     relative_fitness: float = 1e-6
     relative_rmse: float = 1e-6
-    min_fitness: float = 0.3  # at the finest scale; below: failure
+    min_fitness: float = 0.3  # of the result at the coarsest scale's distance; below: failure
     min_points: int = 100  # fewer points at any scale: failure
 
     def __post_init__(self) -> None:
@@ -421,8 +423,10 @@ class _ColoredIcpPeer:
                 logger.debug("colored ICP failed at voxel %.3f m: %s", voxel, exc)
                 return False, np.eye(4)
             T = np.asarray(result.transformation, dtype=np.float64)
-        ok = result is not None and len(result.correspondence_set) > 0
-        return ok and result.fitness >= c.min_fitness, T
+        # Overlap is judged at the coarsest distance: at 1 cm, sensor noise alone (about
+        # 1 cm at 3 m for a Kinect) leaves good alignments with low fitness.
+        check = _reg.evaluate_registration(source[0], target[0], c.voxel_sizes[0], T)
+        return check.fitness >= c.min_fitness, T
 
 
 # --------------------------------------------------------------------------- tracker
@@ -505,10 +509,12 @@ def track(
     guess ``inv(T_w_r) T_w_{k-1} T_{k-2}_{k-1}`` (constant velocity); the result
     ``T_r_k`` chains as ``T_w_k = T_w_r @ T_r_k`` (world = first camera). A tracked frame
     replaces the reference when ``new_keyframe(T_r_k)`` is true (default: always, i.e.
-    frame to frame). When registration fails and a later frame than r has tracked, that
-    frame becomes the reference and the registration is tried once more; if it fails
-    again (or the step from ``T_w_{k-1}`` exceeds the limits), the constant-velocity
-    guess is the pose and the failure is counted.
+    frame to frame). A registration fails when the method says so or the step from
+    ``T_w_{k-1}`` exceeds the limits. Then, if a later frame than r has tracked, that
+    frame (the last tracked one, l) becomes the reference and the registration is tried
+    again; if that fails too, once more from rest (guess ``T_w_l``), so that a wrong
+    velocity cannot lock tracking out. If every try fails, the constant-velocity guess
+    is the pose and the failure is counted.
 
     Args:
         frames: iterable of ``Frame`` of one size, consumed once.
@@ -555,13 +561,16 @@ def track(
                 ref = last = _Reference(position, data, T_w_k)
                 keyframes.append(position)
             else:
-                T_w_guess = T_w_prev @ velocity
+                T_w_guess = _project_rigid(T_w_prev @ velocity)
                 T_w_k = attempt(ref, data, T_w_guess)
                 if T_w_k is None and last.position != ref.position:
                     # The keyframe is too far: the last tracked frame becomes the keyframe.
                     ref = last
                     keyframes.append(ref.position)
                     T_w_k = attempt(ref, data, T_w_guess)
+                if T_w_k is None and not np.allclose(T_w_guess, last.T_w_c, atol=1e-9):
+                    # A wrong velocity must not lock tracking out: retry from rest.
+                    T_w_k = attempt(ref, data, last.T_w_c)
                 if T_w_k is None:
                     failures += 1
                     T_w_k = T_w_guess
@@ -571,7 +580,7 @@ def track(
                     if new_keyframe(se3_inv(ref.T_w_c) @ T_w_k):
                         ref = last
                         keyframes.append(position)
-                velocity = se3_inv(T_w_prev) @ T_w_k
+                velocity = _project_rigid(se3_inv(T_w_prev) @ T_w_k)
             times.append(float(frame.timestamp))
             poses.append(T_w_k)
             T_w_prev = T_w_k

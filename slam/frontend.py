@@ -66,7 +66,7 @@ class FrontendConfig:
     max_condition: float = 1e7  # of the 6x6 Hessian (translation part scaled to metres)
     convergence_eps: float = 1e-5  # stop a level when ||xi|| (rad, m) falls below this
     # keyframe selection
-    kf_min_overlap: float = 0.70  # new keyframe when the inlier fraction drops below this
+    kf_min_overlap: float = 0.70  # new keyframe when the geometric overlap drops below this
     kf_max_translation: float = 0.15  # metres
     kf_max_rotation_deg: float = 12.0
     # sparse initialisation / recovery (ORB + PnP-RANSAC)
@@ -113,7 +113,9 @@ class TrackResult:
         info: (6, 6) Gauss-Newton information of ``T_i_j`` in GTSAM order [omega, v].
         corr: final inlier correspondences with their square-root information.
         n_inliers: number of inlier pairs at the finest level.
-        inlier_fraction: inliers / valid samples at the finest level (overlap proxy).
+        inlier_fraction: inliers / valid samples at the finest level (tracking quality).
+        overlap: fraction of valid samples that project into the keyframe onto valid
+            depth (geometric overlap, used for keyframe selection).
         condition: condition number of the 6x6 Hessian (metres/radians scaled).
         rmse: metres, RMS point-to-point residual of the inliers.
         ok: passed the tracking-quality tests.
@@ -129,6 +131,7 @@ class TrackResult:
     rmse: float
     ok: bool
     used_sparse: bool = False
+    overlap: float = 0.0
 
 
 def compute_normals(points: np.ndarray, valid: np.ndarray, r: int = 2) -> np.ndarray:
@@ -261,7 +264,7 @@ class Tracker:
         c = self.config
         t = float(np.linalg.norm(result.T_i_j[:3, 3]))
         angle = np.degrees(np.arccos(np.clip((np.trace(result.T_i_j[:3, :3]) - 1) / 2, -1, 1)))
-        return (not result.ok or result.inlier_fraction < c.kf_min_overlap
+        return (not result.ok or result.overlap < c.kf_min_overlap
                 or t > c.kf_max_translation or angle > c.kf_max_rotation_deg)
 
     # -- tracking --------------------------------------------------------------------------
@@ -337,7 +340,7 @@ class Tracker:
         ok = n_in >= c.min_inliers and frac >= c.min_inlier_fraction and condition < c.max_condition
         return TrackResult(T_i_j=T, info=0.5 * (H + H.T), corr=last["corr"], n_inliers=n_in,
                            inlier_fraction=frac, condition=condition, rmse=float(last["rmse"]),
-                           ok=bool(ok))
+                           ok=bool(ok), overlap=float(last["overlap"]))
 
     def _samples(self, pred_j: Prediction, normals_j: np.ndarray | None,
                  level: TrackingLevel) -> dict | None:
@@ -387,6 +390,7 @@ class Tracker:
         dist = np.linalg.norm(r, axis=1)
         cos_max = np.cos(np.radians(c.max_normal_angle_deg))
         has_n = (np.abs(n_i).sum(1) > 0) & samples["has_n"]
+        overlap = float(np.count_nonzero(inside & kf.pred.valid[vi, ui])) / n_samples
         m = inside & kf.pred.valid[vi, ui] & (dist < level.max_dist) & has_n
         m &= (n_i * n_j).sum(1) > cos_max
         if m.sum() < 6:
@@ -426,6 +430,7 @@ class Tracker:
         H = J2.T @ WJ.reshape(-1, 6)
         b = J2.T @ Wr.reshape(-1)
         out = {"H": H, "b": b, "n_inliers": len(idx), "inlier_fraction": len(idx) / n_samples,
+               "overlap": overlap,
                "rmse": float(np.sqrt(np.mean(np.sum(r_in**2, axis=1))))}
         if keep_corr:
             out["corr"] = Correspondences(p_j=p_in, q_i=y[idx][good] - r_in,

@@ -46,8 +46,8 @@ class PipelineConfig:
     # information so loop edges are weighed against odometry sensibly.
     backend: BackendConfig = field(default_factory=lambda: BackendConfig(info_scale=0.01))
     loops: LoopConfig = field(default_factory=LoopConfig)
-    lost_sigma_rot: float = 0.2  # rad; weak prior edge bridging a tracking loss
-    lost_sigma_trans: float = 0.2  # metres
+    lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
+    lost_sigma_trans: float = 0.05  # metres
     track_memory: bool = False  # record the peak traced memory (slow; benchmarks only)
     # Which clock stamps a frame's pose. The pointmap comes from the depth image, so its pose
     # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
@@ -239,8 +239,11 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                     if n_valid >= config.frontend.min_inliers:
                         # Restart on this frame: a new keyframe bridged by a weak motion-model edge.
                         new = add_keyframe(frame, pred, T_w_c)
+                        # Divided by info_scale: the backend deflates every edge by it, but
+                        # this prior is a stated sigma, not a sum over correlated points.
                         info = np.diag([1 / config.lost_sigma_rot**2] * 3
                                        + [1 / config.lost_sigma_trans**2] * 3)
+                        info = info / config.backend.info_scale
                         graph.add_constraint(Constraint(i=kf.kf_id, j=new.kf_id, T_i_j=T_kf_pred,
                                                         info=info, corr=None, kind="odometry",
                                                         inlier_fraction=0.0))

@@ -1,0 +1,125 @@
+"""Pipeline: loop closure, recovery from empty depth / tracking failure, complete output."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from datasets.tum import TumSequence, read_trajectory
+from slam.evaluation import evaluate
+from slam.geometry import pose_distance, se3_inv
+from slam.pipeline import LoopConfig, PipelineConfig, run_slam
+from uncertainty.predictors import make_predictor
+
+
+class _ThereAndBack:
+    """Frames 0..n-1 then n-2..0 (re-stamped 1/30 s apart): the camera returns to its start."""
+
+    def __init__(self, seq, n):
+        order = list(range(n)) + list(range(n - 2, -1, -1))
+        self.frames = order
+        self.seq = seq
+
+    def __iter__(self):
+        t0 = self.seq.timestamps[0]
+        for k, i in enumerate(self.frames):
+            f = self.seq[i]
+            yield dataclasses.replace(f, index=k, timestamp=t0 + k / 30.0,
+                                      depth_timestamp=t0 + k / 30.0)
+
+
+def test_loop_closure_reduces_end_point_drift(synthetic_small):
+    seq = TumSequence(synthetic_small, stride=2)
+    there_and_back = _ThereAndBack(seq, len(seq))
+    pred = make_predictor("sensor")
+    # A tracker made to drift: only the coarsest level, uniform weights.
+    from slam.frontend import FrontendConfig, TrackingLevel
+
+    frontend = FrontendConfig(scheme="uniform", tangent_sigma=0.0, sparse="off",
+                              levels=(TrackingLevel(stride=16, max_dist=0.2, iterations=4),),
+                              kf_max_translation=0.05, kf_max_rotation_deg=4.0)
+    drift = {}
+    loops = {}
+    for enabled in (False, True):
+        cfg = PipelineConfig(frontend=frontend,
+                             loops=LoopConfig(enabled=enabled, min_gap=2, max_dist=1.0))
+        res = run_slam(there_and_back, pred, cfg)
+        # First and last frames are the same image: their poses should coincide.
+        drift[enabled] = pose_distance(res.T_w_c[0], res.T_w_c[-1])[0]
+        loops[enabled] = res.loop_closures
+    assert loops[False] == 0 and loops[True] >= 1
+    assert drift[False] > 5e-3, drift  # odometry alone really drifts
+    assert drift[True] < 0.5 * drift[False], drift
+
+
+def _copy_with_empty_depth(src, dst, frames):
+    shutil.copytree(src, dst)
+    depth_lines = [ln for ln in (dst / "depth.txt").read_text().splitlines()
+                   if ln and not ln.startswith("#")]
+    for k in frames:
+        name = depth_lines[k].split()[1]
+        img = cv2.imread(str(dst / name), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(dst / name), np.zeros_like(img))
+    return dst
+
+
+def test_empty_depth_frames_still_give_a_complete_trajectory(synthetic_small, tmp_path):
+    folder = _copy_with_empty_depth(synthetic_small, tmp_path / "seq", frames=[8, 9, 10])
+    seq = TumSequence(folder)
+    out = tmp_path / "traj.txt"
+    res = run_slam(seq, make_predictor("sensor"), PipelineConfig(), trajectory_path=out)
+    t, T = read_trajectory(out)
+    assert len(t) == len(seq) == len(res.timestamps)
+    assert np.isfinite(T).all()
+    kinds = [(e.frame_index, e.kind) for e in res.events]
+    assert (8, "empty_depth") in kinds and (10, "empty_depth") in kinds
+    # Tracking resumes after the gap, and the whole run is still accurate.
+    m = evaluate(res.timestamps, res.T_w_c, *seq.groundtruth)
+    assert m.ate_rmse < 0.05
+
+
+def test_tracking_failure_is_recovered_and_reported(synthetic_small, tmp_path):
+    """A jump in the sequence (frames 10..29 dropped) breaks the motion model."""
+    seq = TumSequence(synthetic_small)
+    frames = [seq[i] for i in list(range(10)) + list(range(30, 40))]
+    res = run_slam(frames, make_predictor("sensor"), PipelineConfig(),
+                   trajectory_path=tmp_path / "t.txt")
+    t, T = read_trajectory(tmp_path / "t.txt")
+    assert len(t) == 20 and np.isfinite(T).all()
+    # Either the sparse initialiser bridged the jump or tracking was lost and restarted;
+    # both are reported on frame 30 (index 10 of the run).
+    events = {(e.frame_index, e.kind) for e in res.events}
+    assert (30, "sparse_init") in events or (30, "recovered") in events, res.events
+    gt_jump = se3_inv(seq[9].T_w_c) @ seq[30].T_w_c
+    est_jump = se3_inv(res.T_w_c[9]) @ res.T_w_c[10]
+    if (30, "sparse_init") in events:
+        assert pose_distance(gt_jump, est_jump)[0] < 0.03
+
+
+def test_interrupted_run_leaves_a_valid_partial_trajectory(synthetic_small, tmp_path):
+    seq = TumSequence(synthetic_small)
+
+    def frames():
+        for i, f in enumerate(seq):
+            if i == 12:
+                raise KeyboardInterrupt
+            yield f
+
+    out = tmp_path / "t.txt"
+    with pytest.raises(KeyboardInterrupt):
+        run_slam(frames(), make_predictor("sensor"), PipelineConfig(), trajectory_path=out)
+    t, T = read_trajectory(out)
+    assert len(t) == 12 and np.isfinite(T).all()
+
+
+def test_pipeline_accuracy_on_synthetic(synthetic_small):
+    seq = TumSequence(synthetic_small)
+    res = run_slam(seq, make_predictor("sensor"), PipelineConfig())
+    m = evaluate(res.timestamps, res.T_w_c, *seq.groundtruth)
+    assert res.keyframes >= 2
+    assert m.ate_rmse < 0.02, m.ate_rmse
+    assert np.all(np.diff(res.timestamps) > 0)
