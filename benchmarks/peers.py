@@ -17,7 +17,8 @@ Peers (Open3D >= 0.18):
   (Chen and Medioni, 1992) on voxel-downsampled clouds with estimated normals, frame to frame.
 - ``o3d_colored_icp``: multi-scale ``registration_colored_icp`` (Park et al., ICCV 2017)
   exactly as Open3D's colored-ICP example runs it (voxels 4, 2, 1 cm; 50, 30, 14
-  iterations; correspondence distance = voxel size), frame to frame.
+  iterations; correspondence distance = voxel size), frame to frame; success is judged
+  by the fitness at the coarsest distance.
 
 Conventions:
 - Open3D's ``compute_rgbd_odometry(source, target, ..., odo_init)`` and
@@ -32,7 +33,8 @@ Conventions:
   step (Open3D reports no success; RGB-D odometry overlap below ``min_overlap``, because
   Open3D reports success with the initial guess when no pixel corresponds; ICP fitness
   below ``min_fitness``; or a step beyond ``max_step_translation`` /
-  ``max_step_rotation_deg``) keeps that guess as the pose, is counted in
+  ``max_step_rotation_deg``) is retried against the last tracked frame and from rest;
+  if every try fails the guess is the pose, the failure is counted in
   ``PeerTrajectory.failures``, and the next frame is registered against the last frame
   that did track. ``track`` is that loop; any ``Registration`` can be plugged into it.
 - Depth comes in metres (float32, 0 or NaN = missing): RGBD images are made with
@@ -135,8 +137,10 @@ class RgbdOdometryConfig(_Common):
 class RgbdKeyframeConfig(RgbdOdometryConfig):
     """Options of ``o3d_rgbd_hybrid_kf``: ``RgbdOdometryConfig`` plus the keyframe rule."""
 
-    keyframe_translation: float = 0.10  # m from the keyframe that starts a new one
-    keyframe_rotation_deg: float = 10.0  # deg from the keyframe that starts a new one
+    # Motion from the keyframe that starts a new one. At 0.10 m / 10 deg, fr1_rpy's far,
+    # flat views (frames 40-60 at 320x240) slide and the ATE of 200 frames is 0.23 m.
+    keyframe_translation: float = 0.05  # m
+    keyframe_rotation_deg: float = 5.0  # deg
 
     def __post_init__(self) -> None:
         super().__post_init__()

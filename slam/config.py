@@ -4,7 +4,9 @@ A file holds any subset of the ``PipelineConfig`` fields, nested by section::
 
     frontend:
       tangent_sigma: 0.02
-      levels: [{stride: 8, max_dist: 0.2, iterations: 8}, {stride: 2, max_dist: 0.04, iterations: 4}]
+      levels:
+        - {stride: 8, max_dist: 0.2, iterations: 8}
+        - {stride: 2, max_dist: 0.04, iterations: 4}
     backend:
       factor: dense
     loops:
@@ -45,7 +47,7 @@ def _build(cls, data, where: str):
         default = getattr(cls(), name) if _has_defaults(cls) else None
         if dataclasses.is_dataclass(default):
             kwargs[name] = _build(type(default), value, f"{where}.{name}")
-        elif name == "levels":
+        elif name == "levels" or (hint is not None and "TrackingLevel" in str(hint)):
             if not isinstance(value, list) or not value:
                 raise ConfigError(f"{where}.levels: expected a non-empty list of levels")
             kwargs[name] = tuple(

@@ -52,11 +52,13 @@ class FrontendConfig:
     scheme_options: tuple[tuple[str, object], ...] = ()  # extra keyword options of the scheme
     # Iteration caps; a level stops early once the update is below ``convergence_eps``.
     levels: tuple[TrackingLevel, ...] = (
-        TrackingLevel(stride=8, max_dist=0.20, iterations=15),
-        TrackingLevel(stride=4, max_dist=0.08, iterations=10),
-        TrackingLevel(stride=2, max_dist=0.04, iterations=3),
+        TrackingLevel(stride=8, max_dist=0.20, iterations=6),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=4),
+        TrackingLevel(stride=4, max_dist=0.04, iterations=2),
     )
     max_normal_angle_deg: float = 60.0  # association gate on normal compatibility
+    interpolate: bool = True  # bilinear keyframe lookup at the sub-pixel projection
+    interp_max_jump: float = 0.05  # relative depth spread of the 4 neighbours (edge test)
     tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
     robust: str = "huber"  # "huber" | "cauchy" | "none": IRLS on the whitened residual norm
     robust_k: float = 1.345  # in units of the robust (MAD) scale of the whitened norms
@@ -66,14 +68,16 @@ class FrontendConfig:
     max_condition: float = 1e7  # of the 6x6 Hessian (translation part scaled to metres)
     convergence_eps: float = 1e-5  # stop a level when ||xi|| (rad, m) falls below this
     # keyframe selection
-    kf_min_overlap: float = 0.70  # new keyframe when the geometric overlap drops below this
+    kf_min_overlap: float = 0.85  # new keyframe when the geometric overlap drops below this
     kf_max_translation: float = 0.15  # metres
     kf_max_rotation_deg: float = 12.0
     # sparse initialisation / recovery (ORB + PnP-RANSAC)
-    orb_features: int = 800
+    orb_features: int = 500
     pnp_reprojection_px: float = 3.0
     pnp_min_inliers: int = 25
-    sparse: str = "auto"  # "auto" | "always" (dense from both starts) | "off"
+    sparse: str = "auto"  # "auto" | "always" (PnP on every frame) | "off"
+    sparse_trigger_m: float = 0.01  # dense moved further from the motion model: check PnP
+    sparse_trigger_deg: float = 1.0
     sparse_disagreement_m: float = 0.005  # sparse vs dense poses further apart: try both
     sparse_disagreement_deg: float = 0.5
 
@@ -272,26 +276,31 @@ class Tracker:
               T_i_j_init: np.ndarray) -> TrackResult:
         """Align frame j (``pred_j``, ``rgb_j``) to keyframe ``kf`` from ``T_i_j_init``.
 
-        The ORB/PnP-RANSAC initialiser runs on every frame (``sparse`` = "auto"); when its
-        pose disagrees with the motion-model guess by more than ``sparse_disagreement_*``
-        (a large or unexpected motion), or the dense result fails the quality tests, the dense
-        alignment also runs from the sparse pose and the result with more inliers at the
-        finest level wins. Projective ICP has local minima for motions of a few degrees, and
-        those minima look plausible by residual alone; the inlier count separates them.
+        The dense alignment runs from the motion-model guess first. The ORB/PnP-RANSAC
+        initialiser then runs when that result fails the quality tests or moved further than
+        ``sparse_trigger_*`` from the guess (a large or unexpected motion), or on every frame
+        with ``sparse="always"``; when its pose disagrees with the dense one by more than
+        ``sparse_disagreement_*``, the dense alignment also runs from the sparse pose and the
+        result with more inliers at the finest level wins. Projective ICP has local minima
+        for motions of a few degrees that look plausible by residual alone; the inlier count
+        separates them.
         """
         c = self.config
-        T_sparse = None
-        if c.sparse != "off":
-            uv, _, desc = self.sparse.detect(rgb_j, pred_j)
-            T_sparse, _ = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
-                                          c.pnp_min_inliers)
         best = self.align(kf, pred_j, None, T_i_j_init)
+        if c.sparse == "off":
+            return best
+        moved_t, moved_r = pose_distance(T_i_j_init, best.T_i_j)
+        large = moved_t > c.sparse_trigger_m or np.degrees(moved_r) > c.sparse_trigger_deg
+        if best.ok and not large and c.sparse != "always":
+            return best
+        uv, _, desc = self.sparse.detect(rgb_j, pred_j)
+        T_sparse, _ = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
+                                      c.pnp_min_inliers)
         if T_sparse is None:
             return best
         dt, dr = pose_distance(T_sparse, best.T_i_j)
-        disagree = (dt > c.sparse_disagreement_m
-                    or np.degrees(dr) > c.sparse_disagreement_deg)
-        if best.ok and not disagree and c.sparse != "always":
+        agree = dt <= c.sparse_disagreement_m and np.degrees(dr) <= c.sparse_disagreement_deg
+        if best.ok and agree:
             return best
         alt = self.align(kf, pred_j, None, T_sparse)
         alt = TrackResult(**{**alt.__dict__, "used_sparse": True})
@@ -300,17 +309,19 @@ class Tracker:
         return best
 
     def align(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray | None,
-              T_i_j_init: np.ndarray) -> TrackResult:
+              T_i_j_init: np.ndarray,
+              levels: tuple[TrackingLevel, ...] | None = None) -> TrackResult:
         """Coarse-to-fine weighted Gauss-Newton from ``T_i_j_init`` (no fallback).
 
         ``normals_j``: (H, W, 3) normals of frame j, or None to compute them at the sampled
         pixels only.
         """
         c = self.config
+        levels = levels or c.levels
         T = np.array(T_i_j_init, dtype=np.float64)
         last = None
         cache: dict[int, dict | None] = {}
-        for level in c.levels:
+        for level in levels:
             if level.stride not in cache:
                 cache[level.stride] = self._samples(pred_j, normals_j, level)
             for _ in range(level.iterations):
@@ -326,8 +337,8 @@ class Tracker:
                 T = orthonormalize(T @ se3_exp(xi))
                 if np.linalg.norm(xi) < c.convergence_eps:
                     break
-        last = self._linearise(kf, pred_j, normals_j, T, c.levels[-1], keep_corr=True,
-                               samples=cache.get(c.levels[-1].stride))
+        last = self._linearise(kf, pred_j, normals_j, T, levels[-1], keep_corr=True,
+                               samples=cache.get(levels[-1].stride))
         if last is None:
             return TrackResult(T_i_j=T, info=np.zeros((6, 6)), corr=None, n_inliers=0,
                                inlier_fraction=0.0, condition=np.inf, rmse=np.inf, ok=False)
@@ -378,20 +389,46 @@ class Tracker:
         z = y[:, 2]
         front = z > c.min_depth
         zs = np.where(front, z, 1.0)
-        ui = np.round(K[0, 0] * y[:, 0] / zs + K[0, 2]).astype(np.int64)
-        vi = np.round(K[1, 1] * y[:, 1] / zs + K[1, 2]).astype(np.int64)
+        uf = K[0, 0] * y[:, 0] / zs + K[0, 2]
+        vf = K[1, 1] * y[:, 1] / zs + K[1, 2]
         Hk, Wk = kf.pred.valid.shape
-        inside = front & (ui >= 0) & (ui < Wk) & (vi >= 0) & (vi < Hk)
-        ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
-        q = kf.pred.points[vi, ui].astype(np.float64)
+        if c.interpolate:
+            # Bilinear lookup of the keyframe pointmap at the sub-pixel projection: the
+            # residual becomes continuous in the pose, so Gauss-Newton converges instead of
+            # chattering between pixel-rounded associations.
+            u0 = np.floor(uf).astype(np.int64)
+            v0 = np.floor(vf).astype(np.int64)
+            inside = front & (u0 >= 0) & (u0 < Wk - 1) & (v0 >= 0) & (v0 < Hk - 1)
+            u0, v0 = np.where(inside, u0, 0), np.where(inside, v0, 0)
+            au, av = (uf - u0)[:, None], (vf - v0)[:, None]
+            P = kf.pred.points
+            q00, q01 = P[v0, u0].astype(np.float64), P[v0, u0 + 1].astype(np.float64)
+            q10, q11 = P[v0 + 1, u0].astype(np.float64), P[v0 + 1, u0 + 1].astype(np.float64)
+            q = (1 - av) * ((1 - au) * q00 + au * q01) + av * ((1 - au) * q10 + au * q11)
+            V = kf.pred.valid
+            all_valid = V[v0, u0] & V[v0, u0 + 1] & V[v0 + 1, u0] & V[v0 + 1, u0 + 1]
+            z00, z01, z10, z11 = q00[:, 2], q01[:, 2], q10[:, 2], q11[:, 2]
+            zmin = np.minimum(np.minimum(z00, z01), np.minimum(z10, z11))
+            zmax = np.maximum(np.maximum(z00, z01), np.maximum(z10, z11))
+            smooth = (zmax - zmin) < c.interp_max_jump * zmin
+            ui = np.where(au[:, 0] < 0.5, u0, u0 + 1)
+            vi = np.where(av[:, 0] < 0.5, v0, v0 + 1)
+            kf_valid = all_valid & smooth
+        else:
+            ui = np.round(uf).astype(np.int64)
+            vi = np.round(vf).astype(np.int64)
+            inside = front & (ui >= 0) & (ui < Wk) & (vi >= 0) & (vi < Hk)
+            ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
+            q = kf.pred.points[vi, ui].astype(np.float64)
+            kf_valid = kf.pred.valid[vi, ui]
         n_i = kf.normals[vi, ui].astype(np.float64)
         n_j = samples["n"] @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
         cos_max = np.cos(np.radians(c.max_normal_angle_deg))
         has_n = (np.abs(n_i).sum(1) > 0) & samples["has_n"]
-        overlap = float(np.count_nonzero(inside & kf.pred.valid[vi, ui])) / n_samples
-        m = inside & kf.pred.valid[vi, ui] & (dist < level.max_dist) & has_n
+        overlap = float(np.count_nonzero(inside & kf_valid)) / n_samples
+        m = inside & kf_valid & (dist < level.max_dist) & has_n
         m &= (n_i * n_j).sum(1) > cos_max
         if m.sum() < 6:
             return None

@@ -20,7 +20,7 @@ import numpy as np
 
 from datasets.frame import Frame
 from slam.backend import BackendConfig, PoseGraph
-from slam.frontend import FrontendConfig, Keyframe, Tracker, TrackResult
+from slam.frontend import FrontendConfig, Keyframe, Tracker, TrackingLevel, TrackResult
 from slam.geometry import orthonormalize, pose_distance, se3_inv
 from slam.types import Constraint
 
@@ -33,10 +33,17 @@ class LoopConfig:
     max_dist: float = 0.6  # metres between keyframe position estimates
     max_angle_deg: float = 40.0
     min_gap: int = 6  # keyframes between the pair
-    max_candidates: int = 5  # nearest candidates scored by ORB matches per new keyframe
+    max_candidates: int = 3  # nearest candidates scored by ORB matches per new keyframe
     min_matches: int = 40  # ORB cross-checked matches (appearance test)
     min_inlier_fraction: float = 0.5  # dense verification
     max_rmse: float = 0.03  # metres, dense verification
+    # Alignment levels of the verification: a loop edge is rare and must be accurate, so it
+    # gets more iterations and a finer last level than frame-to-frame tracking.
+    levels: tuple[TrackingLevel, ...] = (
+        TrackingLevel(stride=8, max_dist=0.20, iterations=10),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=8),
+        TrackingLevel(stride=2, max_dist=0.04, iterations=4),
+    )
 
 
 @dataclass(frozen=True)
@@ -146,7 +153,10 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     events: list[TrackingEvent] = []
     keyframes: dict[int, Keyframe] = {}
     kf: Keyframe | None = None
-    T_w_prev = T_w_prevprev = None
+    # Constant-velocity motion model kept relative to the current keyframe, so that the
+    # backend moving keyframe poses (iSAM2 after a loop closure) cannot corrupt it.
+    T_kf_last = np.eye(4)  # last frame's pose in the current keyframe
+    velocity = np.eye(4)  # last inter-frame motion, T_prev_cur
     lost = False
     t_start = time.perf_counter()
     if config.stamp not in ("depth", "rgb"):
@@ -195,11 +205,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                 T_kf_c = np.eye(4)
             else:
                 T_w_kf = graph.pose(kf.kf_id)
-                if T_w_prev is not None and T_w_prevprev is not None:
-                    T_w_pred = orthonormalize(T_w_prev @ (se3_inv(T_w_prevprev) @ T_w_prev))
-                else:
-                    T_w_pred = T_w_prev if T_w_prev is not None else T_w_kf
-                T_kf_pred = se3_inv(T_w_kf) @ T_w_pred
+                T_kf_pred = orthonormalize(T_kf_last @ velocity)
+                T_w_pred = orthonormalize(T_w_kf @ T_kf_pred)
                 if n_valid < config.frontend.min_inliers:
                     event(frame, "empty_depth",
                           f"only {n_valid} valid points; pose from the motion model")
@@ -256,7 +263,14 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
                         lost = False
                 if result is not None and result.used_sparse and result.ok:
                     event(frame, "sparse_init", "ORB/PnP initialisation used")
-            T_w_prevprev, T_w_prev = T_w_prev, T_w_c
+            if kf is not None and anchors and anchors[-1][0] == kf.kf_id:
+                velocity = orthonormalize(se3_inv(anchors[-1][1]) @ T_kf_c)
+            elif kf is not None and anchors and anchors[-1][0] >= 0:
+                # Keyframe switched on this frame: the previous frame in the new keyframe.
+                k_prev, T_kprev_prev = anchors[-1]
+                T_kf_prev = se3_inv(graph.pose(kf.kf_id)) @ graph.pose(k_prev) @ T_kprev_prev
+                velocity = orthonormalize(se3_inv(T_kf_prev) @ T_kf_c)
+            T_kf_last = T_kf_c
             stamps.append(stamp_of(frame))
             anchors.append((kf.kf_id, T_kf_c))
             frame_seconds.append(time.perf_counter() - t0)
@@ -319,7 +333,7 @@ def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyfra
                                    fc.pnp_reprojection_px, fc.pnp_min_inliers)
     if T_init is None:
         return 0
-    res = tracker.align(old, new.pred, new.normals, T_init)
+    res = tracker.align(old, new.pred, new.normals, T_init, levels=cfg.levels)
     if not (res.ok and res.inlier_fraction >= cfg.min_inlier_fraction
             and res.rmse <= cfg.max_rmse):
         return 0

@@ -260,6 +260,35 @@ def test_track_promotes_last_tracked_frame_when_the_keyframe_fails():
     np.testing.assert_allclose(oracle.calls[1][2], T_0_1 @ T_0_1, atol=1e-9)
 
 
+class BasinOracle(Oracle):
+    """Converges only from a guess within ``basin_deg`` of the truth."""
+
+    def __init__(self, basin_deg: float):
+        super().__init__()
+        self.basin = math.radians(basin_deg)
+
+    def register(self, source, target, init):
+        ok, T = super().register(source, target, init)
+        return ok and pose_distance(T, init)[1] < self.basin, T
+
+
+def test_track_retries_from_rest_when_the_velocity_misleads():
+    # Turn 20 deg, then back: the constant-velocity guess for frame 2 is 40 deg off, the
+    # guess "still at frame 1" 20 deg, inside the 25 deg basin.
+    G = np.stack([np.eye(4), _pose(0, 20, 0, 0, 0, 0), np.eye(4)])
+    frames = [
+        Frame(index=k, timestamp=float(k), rgb=np.zeros((4, 4, 3), np.uint8),
+              depth=np.ones((4, 4), np.float32), K=np.diag([2.0, 2.0, 1.0]), T_w_c=G[k])
+        for k in range(3)
+    ]  # fmt: skip
+    oracle = BasinOracle(25.0)
+    traj = track(frames, make_registration=lambda _i: oracle, **UNGATED)
+    assert traj.failures == 0
+    np.testing.assert_allclose(traj.T_w_c, G, atol=1e-9)
+    assert [(s, t) for s, t, _ in oracle.calls] == [(1, 0), (2, 1), (2, 1)]
+    np.testing.assert_allclose(oracle.calls[2][2], np.eye(4), atol=1e-12)  # T_1_2 guess: rest
+
+
 def test_track_gates_steps_and_counts_failures():
     frames, G = _oracle_frames(4, seed=2)
     traj = track(frames, make_registration=lambda _i: Oracle(), max_step_rotation_deg=1.0)

@@ -83,10 +83,11 @@ def test_normals_at_samples_equal_dense_normals(synthetic_small):
     rng = np.random.default_rng(1)
     v, u = rng.integers(0, 240, 500), rng.integers(0, 320, 500)
     np.testing.assert_allclose(normals_at(pred.points, pred.valid, v, u), dense[v, u], atol=1e-5)
-    n = dense[pred.valid & (np.abs(dense).sum(-1) > 0)]
+    defined = pred.valid & (np.abs(dense).sum(-1) > 0)
+    n = dense[defined]
     np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, atol=1e-5)
     # Oriented towards the camera.
-    assert (np.einsum("ni,ni->n", n, pred.points[pred.valid & (np.abs(dense).sum(-1) > 0)]) <= 0).all()
+    assert (np.einsum("ni,ni->n", n, pred.points[defined]) <= 0).all()
 
 
 def _with_niw(pred: Prediction, kappa: np.ndarray, sigma: float = 0.01) -> Prediction:

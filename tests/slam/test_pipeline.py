@@ -41,7 +41,8 @@ def test_loop_closure_reduces_end_point_drift(synthetic_small):
 
     frontend = FrontendConfig(scheme="uniform", tangent_sigma=0.0, sparse="off",
                               levels=(TrackingLevel(stride=16, max_dist=0.2, iterations=4),),
-                              kf_max_translation=0.05, kf_max_rotation_deg=4.0)
+                              kf_max_translation=0.05, kf_max_rotation_deg=4.0,
+                              min_inliers=50)
     drift = {}
     loops = {}
     for enabled in (False, True):
