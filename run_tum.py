@@ -39,7 +39,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--config", help="YAML/JSON pipeline configuration (unknown keys rejected)")
     p.add_argument("--resolution", default="320x240",
                    help="tracking resolution WxH (frames are resized; K adjusted)")
-    p.add_argument("--undistort", action="store_true", help="undistort images (OpenCV)")
+    p.add_argument("--no-undistort", action="store_true",
+                   help="skip undistortion (by default images are undistorted with OpenCV "
+                        "when the camera model has distortion, e.g. Freiburg 1/2)")
     p.add_argument("--intrinsics", help="camera intrinsics override file (YAML/JSON)")
     p.add_argument("--synthetic-frames", type=int, default=DEFAULT_SYNTHETIC["frames"],
                    help="frames of the generated default sequence")
@@ -114,7 +116,7 @@ def _run(args) -> int:
         from slam.errors import SlamError
 
         raise SlamError(f"--stride must be >= 1, got {args.stride}")
-    sequence = TumSequence(seq_path, intrinsics=args.intrinsics, undistort=args.undistort,
+    sequence = TumSequence(seq_path, intrinsics=args.intrinsics, undistort=not args.no_undistort,
                            resize=_resolution(args.resolution), max_frames=args.max_frames,
                            stride=args.stride)
     options = {"folder": args.npz_dir} if args.predictor == "npz" else {}
