@@ -37,12 +37,12 @@ class LoopConfig:
     min_matches: int = 40  # ORB cross-checked matches (appearance test)
     min_inlier_fraction: float = 0.5  # dense verification
     max_rmse: float = 0.03  # metres, dense verification
-    # Alignment levels of the verification: a loop edge is rare and must be accurate, so it
-    # gets more iterations and a finer last level than frame-to-frame tracking.
+    # Alignment levels of the verification, independent of the tracker's (a deliberately
+    # coarse tracker still gets accurate loop edges).
     levels: tuple[TrackingLevel, ...] = (
-        TrackingLevel(stride=8, max_dist=0.20, iterations=10),
-        TrackingLevel(stride=4, max_dist=0.08, iterations=8),
-        TrackingLevel(stride=2, max_dist=0.04, iterations=4),
+        TrackingLevel(stride=8, max_dist=0.20, iterations=6),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=4),
+        TrackingLevel(stride=4, max_dist=0.04, iterations=2),
     )
 
 
@@ -51,7 +51,8 @@ class PipelineConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
     # information so loop edges are weighed against odometry sensibly.
-    backend: BackendConfig = field(default_factory=lambda: BackendConfig(info_scale=0.01))
+    backend: BackendConfig = field(default_factory=lambda: BackendConfig(
+        info_scale=0.01, lm_relative_error_tol=1e-6, lm_max_iterations=30))
     loops: LoopConfig = field(default_factory=LoopConfig)
     lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
     lost_sigma_trans: float = 0.05  # metres

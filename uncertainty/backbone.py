@@ -1,0 +1,260 @@
+"""Embedded RGB-D pointmap backbone: the small network that stands where MASt3R stands.
+
+``RGBDBackbone`` maps an RGB-D frame at the tracking resolution (320x240 by default) to
+
+- a refined depth (holes filled, sensor noise and flying pixels corrected) and its pointmap
+  X0 in the frame's own OpenCV camera coordinates (pinhole unprojection with K),
+- a DUSt3R-style confidence ``conf = 1 + exp(x)`` (TRUST3R.md section 1), trained with
+  ``c ||X0 - x_gt|| - alpha log c``, alpha = 0.2 (``uncertainty.losses.dust3r_conf_loss``),
+- encoder and decoder feature maps at 1/8 resolution, the analogue of MASt3R's encoder and
+  decoder tokens [H, H'] that the Trust3R heads read (``BackboneOutput.features``).
+
+Architecture (channels at each stride, ``BackboneConfig``): a strided conv encoder
+(/2, /4, /8) with residual blocks, a dilated residual decoder at /8 (context for large holes),
+and a U-Net style upsampling path with skip connections back to full resolution, where a
+3x3 + 1x1 convolution predicts two channels: a log-depth residual on a hole-filled prior and
+the confidence logit. The prior is a parameter-free normalised-convolution pyramid
+(``fill_depth_holes``), so holes start from a sensible depth and the network learns a
+correction instead of absolute depth.
+
+Inputs: rgb (B, 3, H, W) float in [0, 1]; depth (B, H, W) float32 metres, 0 = missing;
+K (B, 3, 3) intrinsics of that image. H and W must be multiples of ``BackboneConfig.stride``
+(the predictor pads). Outputs are channels-last like ``uncertainty.prediction.Prediction``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from uncertainty.errors import UncertaintyError
+
+#: ImageNet statistics used to normalise rgb in [0, 1].
+RGB_MEAN = (0.485, 0.456, 0.406)
+RGB_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """Shape of the embedded backbone.
+
+    Attributes:
+        c2, c4, c8: channels at strides 2, 4 and 8 (c8 is the width of each token map).
+        c1: channels of the full-resolution output convolution.
+        dec_dilations: dilation of each decoder residual block at stride 8.
+        depth_scale: metres mapped to 1.0 in the network's depth input channels.
+        min_depth, max_depth: metres; the predicted depth is clamped into this range.
+        max_residual: bound of the log-depth residual (tanh-squashed), so the refined depth
+            stays within a factor exp(max_residual) of the hole-filled prior.
+    """
+
+    c2: int = 16
+    c4: int = 32
+    c8: int = 64
+    c1: int = 8
+    dec_dilations: tuple[int, ...] = (2, 4, 1)
+    depth_scale: float = 4.0
+    min_depth: float = 0.1
+    max_depth: float = 12.0
+    max_residual: float = 1.0
+
+    def __post_init__(self):
+        for name in ("c2", "c4", "c8", "c1"):
+            if int(getattr(self, name)) < 1:
+                raise UncertaintyError(f"BackboneConfig.{name}: must be >= 1")
+        if not 0 < self.min_depth < self.max_depth:
+            raise UncertaintyError(
+                f"BackboneConfig: need 0 < min_depth < max_depth, got {self.min_depth}, "
+                f"{self.max_depth}"
+            )
+
+    @property
+    def stride(self) -> int:
+        """Pixels per feature cell along each axis (the token patch size)."""
+        return 8
+
+    @property
+    def feature_channels(self) -> int:
+        """C of the concatenated [H, H'] features the heads read."""
+        return 2 * self.c8
+
+
+@dataclass(frozen=True, eq=False)
+class BackboneOutput:
+    """Everything the backbone predicts for a batch.
+
+    Attributes:
+        points: (B, H, W, 3) X0, metres, OpenCV camera frame of the input image.
+        depth: (B, H, W) refined depth z, metres (holes filled).
+        conf_logit: (B, H, W) raw confidence x; conf = 1 + exp(x).
+        enc: (B, c8, H/8, W/8) encoder features (MASt3R's H).
+        dec: (B, c8, H/8, W/8) decoder features (MASt3R's H').
+    """
+
+    points: Tensor
+    depth: Tensor
+    conf_logit: Tensor
+    enc: Tensor
+    dec: Tensor
+
+    @property
+    def conf(self) -> Tensor:
+        """(B, H, W) DUSt3R confidence 1 + exp(x) >= 1."""
+        return 1.0 + torch.exp(self.conf_logit.clamp_max(30.0))
+
+    @property
+    def features(self) -> Tensor:
+        """(B, 2 c8, H/8, W/8) concatenated [H, H'] for the Trust3R heads."""
+        return torch.cat([self.enc, self.dec], dim=1)
+
+
+def fill_depth_holes(depth: Tensor, levels: int = 7, default: float = 2.0) -> Tensor:
+    """Fill missing depth by a normalised-convolution pyramid (parameter-free prior).
+
+    At each level the valid depths are box-averaged (sum of depth / number of valid pixels
+    over 2x2 cells); going back up, a pixel with no valid reading in its cell takes the
+    coarser level's value. A frame with no valid pixel at all gets ``default`` metres.
+
+    Args:
+        depth: (B, H, W) float metres, 0 (or non-finite) means missing.
+        levels: pyramid levels (7 covers holes up to ~128 px).
+        default: metres for frames without any valid reading.
+
+    Returns:
+        (B, H, W) depth with every pixel > 0; valid input pixels keep their value.
+    """
+    d = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0).unsqueeze(1)
+    m = (d > 0).to(d.dtype)
+    sums, counts = [d * m], [m]
+    for _ in range(levels):
+        if min(sums[-1].shape[-2:]) < 2:
+            break
+        sums.append(F.avg_pool2d(sums[-1], 2, ceil_mode=True))
+        counts.append(F.avg_pool2d(counts[-1], 2, ceil_mode=True))
+    coarse_s, coarse_c = sums[-1], counts[-1]
+    total = coarse_s.sum(dim=(-2, -1), keepdim=True)
+    n = coarse_c.sum(dim=(-2, -1), keepdim=True)
+    fallback = torch.where(n > 0, total / n.clamp_min(1e-12), torch.full_like(n, default))
+    filled = torch.where(coarse_c > 0, coarse_s / coarse_c.clamp_min(1e-12), fallback)
+    for s, c in zip(reversed(sums[:-1]), reversed(counts[:-1])):
+        up = F.interpolate(filled, size=s.shape[-2:], mode="nearest")
+        filled = torch.where(c > 0, s / c.clamp_min(1e-12), up)
+    return filled.squeeze(1)
+
+
+def unproject_depth(depth: Tensor, K: Tensor) -> Tensor:
+    """Pinhole unprojection, (B, H, W) metres + (B, 3, 3) K -> (B, H, W, 3) camera points.
+
+    Pixel centres at integer coordinates (OpenCV/TUM, as ``slam.geometry.unproject``).
+    """
+    B, H, W = depth.shape
+    u = torch.arange(W, dtype=depth.dtype, device=depth.device).view(1, 1, W)
+    v = torch.arange(H, dtype=depth.dtype, device=depth.device).view(1, H, 1)
+    fx, fy = K[:, 0, 0].view(B, 1, 1), K[:, 1, 1].view(B, 1, 1)
+    cx, cy = K[:, 0, 2].view(B, 1, 1), K[:, 1, 2].view(B, 1, 1)
+    return torch.stack([(u - cx) / fx * depth, (v - cy) / fy * depth, depth], dim=-1)
+
+
+def _conv(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation)
+
+
+class ResBlock(nn.Module):
+    """x + conv(GELU(conv(x))), 3x3 convolutions with the given dilation; (B, C, h, w)."""
+
+    def __init__(self, channels: int, dilation: int = 1):
+        super().__init__()
+        self.conv1 = _conv(channels, channels, dilation=dilation)
+        self.conv2 = _conv(channels, channels, dilation=dilation)
+        # Small last layer: each block starts close to the identity (stable without norms).
+        nn.init.normal_(self.conv2.weight, std=1e-3)
+        nn.init.zeros_(self.conv2.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.conv2(F.gelu(self.conv1(x)))
+
+
+class RGBDBackbone(nn.Module):
+    """The embedded pointmap backbone (see the module docstring)."""
+
+    IN_CHANNELS = 6  # rgb (3), sensor depth, sensor valid mask, hole-filled prior
+
+    def __init__(self, config: BackboneConfig = BackboneConfig()):
+        super().__init__()
+        self.config = c = config
+        self.register_buffer("rgb_mean", torch.tensor(RGB_MEAN).view(1, 3, 1, 1), False)
+        self.register_buffer("rgb_std", torch.tensor(RGB_STD).view(1, 3, 1, 1), False)
+        self.enc2 = _conv(self.IN_CHANNELS, c.c2, stride=2)
+        self.enc4 = nn.Sequential(_conv(c.c2, c.c4, stride=2), nn.GELU(), ResBlock(c.c4))
+        self.enc8 = nn.Sequential(
+            _conv(c.c4, c.c8, stride=2), nn.GELU(), ResBlock(c.c8), ResBlock(c.c8, 2)
+        )
+        self.decoder = nn.Sequential(*[ResBlock(c.c8, d) for d in c.dec_dilations])
+        self.up4 = _conv(c.c8 + c.c4, c.c4)
+        self.up2 = _conv(c.c4 + c.c2, c.c2)
+        self.up1 = _conv(c.c2 + self.IN_CHANNELS, c.c1)
+        self.out = nn.Conv2d(c.c1, 2, 1)
+        # Start at the prior: zero residual and conf = 1 + exp(0) = 2 everywhere.
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def _inputs(self, rgb: Tensor, depth: Tensor) -> tuple[Tensor, Tensor]:
+        c = self.config
+        depth = torch.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
+        valid = (depth > 0).to(rgb.dtype)
+        prior = fill_depth_holes(depth).clamp(c.min_depth, c.max_depth)
+        x = torch.cat(
+            [
+                (rgb - self.rgb_mean) / self.rgb_std,
+                (depth / c.depth_scale).unsqueeze(1),
+                valid.unsqueeze(1),
+                (prior / c.depth_scale).unsqueeze(1),
+            ],
+            dim=1,
+        )
+        return x, prior
+
+    def forward(self, rgb: Tensor, depth: Tensor, K: Tensor) -> BackboneOutput:
+        """rgb (B, 3, H, W) in [0, 1], depth (B, H, W) m (0 = missing), K (B, 3, 3).
+
+        Returns ``BackboneOutput`` at (H, W), features at (H/8, W/8).
+        """
+        s = self.config.stride
+        if rgb.ndim != 4 or rgb.shape[1] != 3 or depth.shape != (rgb.shape[0], *rgb.shape[2:]):
+            raise UncertaintyError(
+                f"RGBDBackbone: expected rgb (B, 3, H, W) and depth (B, H, W), got "
+                f"{tuple(rgb.shape)} and {tuple(depth.shape)}"
+            )
+        H, W = depth.shape[-2:]
+        if H % s or W % s:
+            raise UncertaintyError(f"RGBDBackbone: H, W must be multiples of {s}, got {H}x{W}")
+        if K.shape != (rgb.shape[0], 3, 3):
+            raise UncertaintyError(f"RGBDBackbone: K must be (B, 3, 3), got {tuple(K.shape)}")
+        x, prior = self._inputs(rgb, depth)
+        f2 = F.gelu(self.enc2(x))
+        f4 = self.enc4(f2)
+        enc = self.enc8(f4)
+        dec = self.decoder(enc)
+        y = F.interpolate(dec, size=f4.shape[-2:], mode="bilinear", align_corners=False)
+        y = F.gelu(self.up4(torch.cat([y, f4], dim=1)))
+        y = F.interpolate(y, size=f2.shape[-2:], mode="bilinear", align_corners=False)
+        y = F.gelu(self.up2(torch.cat([y, f2], dim=1)))
+        y = F.interpolate(y, size=(H, W), mode="bilinear", align_corners=False)
+        y = self.out(F.gelu(self.up1(torch.cat([y, x], dim=1))))
+        c = self.config
+        residual = c.max_residual * torch.tanh(y[:, 0] / c.max_residual)
+        z = (prior * torch.exp(residual.float())).clamp(c.min_depth, c.max_depth)
+        points = unproject_depth(z, K.to(z.dtype))
+        return BackboneOutput(points=points, depth=z, conf_logit=y[:, 1].float(), enc=enc,
+                              dec=dec)
+
+
+def rgb_to_tensor(rgb_u8) -> Tensor:
+    """(H, W, 3) or (B, H, W, 3) uint8 RGB array/tensor -> (B, 3, H, W) float32 in [0, 1]."""
+    t = torch.as_tensor(rgb_u8)
+    if t.ndim == 3:
+        t = t.unsqueeze(0)
+    return t.permute(0, 3, 1, 2).float().div_(255.0)
