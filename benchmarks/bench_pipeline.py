@@ -44,7 +44,7 @@ def accuracy(data: Path, schemes: list[str], resolution=(320, 240), peers: bool 
     seq = TumSequence(data / RPY, resize=resolution, undistort=True)
     gt_t, gt_T = seq.groundtruth
     out: dict[str, dict] = {}
-    peer_file = data / "tum/peers/rgbdslam/rgbd_dataset_freiburg1_rpy-rgbdslam.txt"
+    peer_file = data / "tum/peers/rgbdslam/freiburg1_rpy-rgbdslam.txt"
     est_t, est_T = read_trajectory(peer_file)
     t_sub, T_sub = restrict_to_span(est_t, est_T, seq.timestamps[0], seq.timestamps[-1],
                                     margin=0.02)

@@ -679,6 +679,7 @@ COLUMNS: dict[str, Column] = {
         Column("keyframes", "keyframes", "d", None),
         Column("loop_closures", "loop closures", "d", None),
         Column("lost_frames", "lost frames", "d", "lower"),
+        Column("peak_memory_mb", "peak memory (MB)", ".0f", "lower"),
     )
 }
 DEFAULT_TABLE_COLUMNS = (
