@@ -19,7 +19,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent
 DEFAULT_CACHE = REPO / "cache"
-DEFAULT_SYNTHETIC = {"frames": 300, "seed": 7}
+DEFAULT_SYNTHETIC = {"frames": 660, "seed": 7}  # ~22 s: the path closes its loop
 
 log = logging.getLogger("run_tum")
 

@@ -49,7 +49,7 @@ from torch import Tensor, nn
 from datasets import tum
 from datasets.camera import TUM_DEPTH_SCALE
 from datasets.errors import Trust3RError
-from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, unproject_depth
+from uncertainty.backbone import BackboneConfig, RGBDBackbone, unproject_depth
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
     ConvHead,
@@ -310,7 +310,9 @@ def _save_state(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
-def _cosine(optimizer: torch.optim.Optimizer, total_steps: int) -> torch.optim.lr_scheduler.LRScheduler:
+def _cosine(optimizer: torch.optim.Optimizer, total_steps: int
+            ) -> torch.optim.lr_scheduler.LambdaLR:
+    """Cosine decay from the peak lr to 0 over ``total_steps``, no warm-up."""
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: 0.5 * (1.0 + math.cos(math.pi * min(s, total_steps) / total_steps))
     )
@@ -341,13 +343,13 @@ class BackboneTrainConfig:
 
     model: BackboneConfig = field(default_factory=BackboneConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
-    steps: int = 3000
+    steps: int = 1500
     batch: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
     alpha: float = 0.2
     seed: int = 0
-    val_every: int = 500
+    val_every: int = 250
     save_every: int = 250
 
 

@@ -1,0 +1,391 @@
+"""The embedded ``trust3r`` predictor and its baselines, from the shipped checkpoints.
+
+``EmbeddedPredictor(method=...)`` runs the frozen ``RGBDBackbone`` once per frame and one
+head family on its [H, H'] features, and returns a ``Prediction`` at the frame's own
+resolution (the frame arrives already resized to the tracking resolution):
+
+========== ===================================================================== ==========
+method     Prediction fields                                                     scalar u
+========== ===================================================================== ==========
+trust3r    points = refined mean m, conf, kappa, nu, L (NIW, TRUST3R.md sec. 2)  epi trace
+backbone   points = X0, conf (DUSt3R confidence)                                 -log c
+hetero     points = X0, conf, var (isotropic, m^2)                               3 var
+mc_dropout points = MC mean, conf, cov (diagonal, T = 16 passes)                 trace cov
+ensemble   points = ensemble mean, conf, cov (diagonal, K = 5 members)           trace cov
+nig        points = gamma, conf, cov (diagonal total variance, XYZ-NIG)          epi trace
+========== ===================================================================== ==========
+
+Inference is deterministic: eval mode, ``torch.inference_mode``, and MC dropout draws its
+masks from a fixed seed inside ``torch.random.fork_rng`` (the global RNG is untouched).
+torch is imported only here (and in the other torch modules of ``uncertainty``), never by
+``slam``; the predictor registry resolves these classes lazily by name.
+
+Checkpoints: ``uncertainty/checkpoints/<name>.pt`` (state dicts) and ``manifest.json``
+(sha256, size, config, data seeds, training time, validation and check metrics per
+model). Every load verifies the hash; a missing or altered file raises ``CheckpointError``
+naming the file with the expected and actual hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from datasets.frame import Frame
+from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, rgb_to_tensor
+from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.heads import HeadConfig, set_mc_dropout
+from uncertainty.prediction import Prediction
+from uncertainty.torch_dist import nig_decompose, niw_decompose
+
+logger = logging.getLogger(__name__)
+
+MANIFEST_NAME = "manifest.json"
+#: Folder of the shipped checkpoints.
+DEFAULT_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+#: Methods of ``EmbeddedPredictor`` (registry names in ``PREDICTOR_NAMES``).
+METHODS: tuple[str, ...] = ("trust3r", "backbone", "hetero", "mc_dropout", "ensemble", "nig")
+#: Uncertainty readouts of ``MethodOutput.unc`` per method (first: the default ranking).
+READOUTS: dict[str, tuple[str, ...]] = {
+    "trust3r": ("epistemic", "total", "aleatoric"),
+    "backbone": ("neg_log_conf",),
+    "hetero": ("total",),
+    "mc_dropout": ("total", "epistemic", "aleatoric"),
+    "ensemble": ("total", "epistemic", "aleatoric"),
+    "nig": ("epistemic", "total", "aleatoric"),
+}
+#: Noise floor (m^2) added to moment-matched MC-dropout / ensemble variances for NLL.
+GAUSSIAN_VAR_FLOOR = 1e-6
+
+
+class CheckpointError(UncertaintyError):
+    """A shipped checkpoint is missing, altered (hash mismatch) or not in the manifest."""
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_manifest(checkpoint_dir: str | Path | None = None) -> dict:
+    """The parsed ``manifest.json`` of ``checkpoint_dir`` (default: the shipped folder)."""
+    path = Path(checkpoint_dir or DEFAULT_CHECKPOINT_DIR) / MANIFEST_NAME
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint manifest {path} not found")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: invalid JSON ({exc})") from None
+    if not isinstance(manifest.get("models"), dict):
+        raise CheckpointError(f"{path}: no 'models' mapping")
+    return manifest
+
+
+def load_verified_state(name: str, checkpoint_dir: str | Path | None = None
+                        ) -> tuple[dict[str, Tensor], dict]:
+    """State dict and manifest entry of model ``name``, after checking its sha256.
+
+    Raises:
+        CheckpointError: unknown name, missing file, or hash mismatch (message names the
+            file and both hashes).
+    """
+    folder = Path(checkpoint_dir or DEFAULT_CHECKPOINT_DIR)
+    manifest = load_manifest(folder)
+    if name not in manifest["models"]:
+        raise CheckpointError(f"{folder / MANIFEST_NAME}: no model {name!r}; available: "
+                              f"{', '.join(sorted(manifest['models']))}")
+    entry = manifest["models"][name]
+    path = folder / entry["file"]
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} is missing (manifest expects sha256 "
+                              f"{entry['sha256']})")
+    actual = sha256_file(path)
+    if actual != entry["sha256"]:
+        raise CheckpointError(f"checkpoint file {path}: sha256 mismatch, expected "
+                              f"{entry['sha256']}, got {actual}")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    return state, entry
+
+
+def backbone_config_from_dict(d: dict) -> BackboneConfig:
+    """``BackboneConfig`` from its JSON form (lists back to tuples)."""
+    d = dict(d)
+    d["dec_dilations"] = tuple(d["dec_dilations"])
+    return BackboneConfig(**d)
+
+
+def load_backbone(checkpoint_dir: str | Path | None = None) -> RGBDBackbone:
+    """The shipped, frozen backbone in eval mode (hash-verified)."""
+    state, entry = load_verified_state("backbone", checkpoint_dir)
+    model = RGBDBackbone(backbone_config_from_dict(entry["config"]["model"]))
+    model.load_state_dict(state)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model.eval()
+
+
+def load_head(kind: str, checkpoint_dir: str | Path | None = None) -> tuple[nn.Module, dict]:
+    """A shipped head of family ``kind`` in eval mode and its manifest entry."""
+    from uncertainty.training import build_head
+
+    state, entry = load_verified_state(kind, checkpoint_dir)
+    cfg = entry["config"]
+    model = build_head(kind, HeadConfig(**cfg["head"]), ensemble_k=int(cfg["ensemble_k"]))
+    model.load_state_dict(state)
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model.eval(), entry
+
+
+# --------------------------------------------------------------------------- inference
+
+
+@dataclass(frozen=True, eq=False)
+class MethodOutput:
+    """Batched output of one method (torch, float32).
+
+    Attributes:
+        points: (B, H, W, 3) mean prediction, metres, camera frame.
+        X0: (B, H, W, 3) backbone points, metres.
+        depth: (B, H, W) backbone depth, metres.
+        conf: (B, H, W) backbone confidence >= 1.
+        unc: readout name -> (B, H, W) scalar uncertainty (m^2 traces; -log c for backbone).
+        kappa, nu: (B, H, W), L: (B, H, W, 3, 3) for trust3r, else None.
+        var_axes: (B, H, W, 3) per-axis Gaussian/Student-t variance, m^2, or None.
+        gate: (B, H, W) gate of the residual (trust3r), or None.
+    """
+
+    points: Tensor
+    X0: Tensor
+    depth: Tensor
+    conf: Tensor
+    unc: dict[str, Tensor]
+    kappa: Tensor | None = None
+    nu: Tensor | None = None
+    L: Tensor | None = None
+    var_axes: Tensor | None = None
+    gate: Tensor | None = None
+
+
+def _gaussian_mixture(means: list[Tensor], vars_: list[Tensor]) -> tuple[Tensor, dict, Tensor]:
+    """Moment-match isotropic Gaussians (each mean (B,H,W,3), var (B,H,W)) to a diagonal one."""
+    mu = torch.stack(means).mean(0)
+    epi = torch.stack([(m - mu).square() for m in means]).mean(0)  # (B, H, W, 3)
+    alea = torch.stack(vars_).mean(0).unsqueeze(-1).expand_as(epi)
+    var_axes = alea + epi + GAUSSIAN_VAR_FLOOR
+    unc = {"total": var_axes.sum(-1), "epistemic": epi.sum(-1), "aleatoric": alea.sum(-1)}
+    return mu, unc, var_axes
+
+
+def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None, *,
+               gated_residual: bool = True, mc_samples: int = 16, mc_seed: int = 0,
+               niw_variant: str = "paper") -> MethodOutput:
+    """Apply a head family to a backbone output (no grad; caller sets eval mode).
+
+    Args:
+        method: one of ``METHODS``.
+        backbone_out: output of ``RGBDBackbone`` on the batch.
+        head: the loaded head (None for "backbone").
+        gated_residual: trust3r only; False is the m = X0 ablation (NIW unchanged).
+        mc_samples: stochastic passes of MC dropout (paper T = 16).
+        mc_seed: seed of the dropout masks (deterministic inference).
+        niw_variant: decomposition variant of the NIW readouts ("paper" or "public_code").
+    """
+    if method not in METHODS:
+        raise UnknownNameError("embedded method", method, METHODS)
+    X0 = backbone_out.points.float()
+    feats = backbone_out.features
+    conf = backbone_out.conf
+    common = {"X0": X0, "depth": backbone_out.depth.float(), "conf": conf}
+    if method == "backbone":
+        return MethodOutput(points=X0, unc={"neg_log_conf": -torch.log(conf)}, **common)
+    if head is None:
+        raise UncertaintyError(f"run_method: method {method!r} needs a head")
+    if method == "trust3r":
+        out = head(feats, X0)
+        kappa, nu, L = out.kappa.float(), out.nu.float(), out.L.float()
+        dec = niw_decompose(kappa, nu, L, niw_variant)
+        unc = {name: dec.readout(name) for name in ("epistemic", "total", "aleatoric")}
+        var_axes = torch.diagonal(dec.predictive, dim1=-2, dim2=-1)
+        m = out.m.float() if gated_residual else X0
+        return MethodOutput(points=m, unc=unc, kappa=kappa, nu=nu, L=L, var_axes=var_axes,
+                            gate=None if out.gate is None else out.gate.float(), **common)
+    if method == "hetero":
+        out = head(feats, X0)
+        var = out.var.float()
+        var_axes = var.unsqueeze(-1).expand(*var.shape, 3) if var.ndim == 3 else var
+        return MethodOutput(points=X0, unc={"total": var_axes.sum(-1)}, var_axes=var_axes,
+                            **common)
+    if method == "nig":
+        p = head(feats, X0)
+        dec = nig_decompose(p.v.float(), p.alpha.float(), p.beta.float())
+        unc = {k: dec[k].sum(-1) for k in ("epistemic", "total", "aleatoric")}
+        # Student-t variance of each coordinate: beta (1 + v) / (v (alpha - 1)) = total.
+        return MethodOutput(points=p.gamma.float(), unc=unc, var_axes=dec.total, **common)
+    if method == "ensemble":
+        outs = [member(feats, X0) for member in head.members]
+    else:  # mc_dropout
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(mc_seed)
+            set_mc_dropout(head, True)
+            try:
+                outs = [head(feats, X0) for _ in range(mc_samples)]
+            finally:
+                set_mc_dropout(head, False)
+    mu, unc, var_axes = _gaussian_mixture([o.mean.float() for o in outs],
+                                          [o.var.float() for o in outs])
+    return MethodOutput(points=mu, unc=unc, var_axes=var_axes, **common)
+
+
+@dataclass(frozen=True)
+class EmbeddedPredictorConfig:
+    """Options of ``EmbeddedPredictor``.
+
+    Attributes:
+        method: one of ``METHODS``.
+        checkpoint_dir: folder with manifest.json (None: the shipped checkpoints).
+        bf16: run under CPU bfloat16 autocast (faster, less accurate; fp32 is the default).
+        gated_residual: trust3r: use the refined mean m (False: m = X0 ablation).
+        mc_samples: MC dropout passes T.
+        min_depth, max_depth: metres; pixels whose predicted depth is outside are invalid.
+        threads: torch intra-op threads to set at construction (None: leave as is).
+    """
+
+    method: str = "trust3r"
+    checkpoint_dir: str | None = None
+    bf16: bool = False
+    gated_residual: bool = True
+    mc_samples: int = 16
+    min_depth: float = 0.3
+    max_depth: float = 6.0
+    threads: int | None = None
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise UnknownNameError("embedded method", self.method, METHODS)
+        if self.mc_samples < 1 or not 0 <= self.min_depth < self.max_depth:
+            raise UncertaintyError("EmbeddedPredictorConfig: need mc_samples >= 1 and "
+                                   f"0 <= min_depth < max_depth, got {self.mc_samples}, "
+                                   f"{self.min_depth}, {self.max_depth}")
+
+
+class EmbeddedPredictor:
+    """Frame -> Prediction with the shipped backbone and one head family (module docstring)."""
+
+    def __init__(self, config: EmbeddedPredictorConfig | None = None, **options):
+        if config is not None and options:
+            raise UncertaintyError("embedded predictor: pass either config or keyword options")
+        try:
+            self.config = config or EmbeddedPredictorConfig(**options)
+        except TypeError as exc:
+            raise UncertaintyError(f"embedded predictor: {exc}") from None
+        cfg = self.config
+        if cfg.threads is not None:
+            torch.set_num_threads(int(cfg.threads))
+        self.name = "trust3r" if cfg.method == "trust3r" else f"embedded_{cfg.method}"
+        self.backbone = load_backbone(cfg.checkpoint_dir)
+        self.head = None if cfg.method == "backbone" else load_head(cfg.method,
+                                                                     cfg.checkpoint_dir)[0]
+        self.stride = self.backbone.config.stride
+
+    @torch.inference_mode()
+    def forward(self, rgb: Tensor, depth: Tensor, K: Tensor) -> MethodOutput:
+        """Batched inference: rgb (B, 3, H, W) [0, 1], depth (B, H, W) m, K (B, 3, 3).
+
+        Any H, W: inputs are padded (replicate) to multiples of 8 at the bottom/right, which
+        leaves K unchanged, and outputs cropped back.
+        """
+        H, W = depth.shape[-2:]
+        ph, pw = (-H) % self.stride, (-W) % self.stride
+        if ph or pw:
+            rgb = F.pad(rgb, (0, pw, 0, ph), mode="replicate")
+            depth = F.pad(depth.unsqueeze(1), (0, pw, 0, ph), mode="replicate").squeeze(1)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.config.bf16):
+            bb = self.backbone(rgb, depth, K)
+            out = run_method(self.config.method, bb, self.head,
+                             gated_residual=self.config.gated_residual,
+                             mc_samples=self.config.mc_samples)
+        if ph or pw:
+            out = _crop(out, H, W)
+        return out
+
+    def predict(self, frame: Frame) -> Prediction:
+        """Prediction of ``frame`` at its resolution (float32 arrays, metres / m^2)."""
+        rgb = rgb_to_tensor(np.ascontiguousarray(frame.rgb))
+        depth = torch.from_numpy(np.nan_to_num(np.asarray(frame.depth, np.float32), nan=0.0))
+        K = torch.from_numpy(np.asarray(frame.K, np.float32))
+        out = self.forward(rgb, depth[None], K[None])
+        return to_prediction(out, 0, self.config, source=self.name)
+
+
+def _crop(out: MethodOutput, H: int, W: int) -> MethodOutput:
+    def c(t):
+        return None if t is None else t[:, :H, :W]
+
+    return MethodOutput(points=c(out.points), X0=c(out.X0), depth=c(out.depth),
+                        conf=c(out.conf), unc={k: c(v) for k, v in out.unc.items()},
+                        kappa=c(out.kappa), nu=c(out.nu), L=c(out.L),
+                        var_axes=c(out.var_axes), gate=c(out.gate))
+
+
+def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
+                  source: str) -> Prediction:
+    """Batch element ``b`` of a ``MethodOutput`` as a numpy ``Prediction``."""
+    def np32(t):
+        return None if t is None else t[b].detach().float().cpu().numpy().astype(np.float32)
+
+    points = np32(out.points)
+    z = points[..., 2]
+    valid = np.isfinite(points).all(-1) & (z > config.min_depth) & (z < config.max_depth)
+    fields: dict = {"conf": np32(out.conf)}
+    method = config.method
+    if method == "trust3r":
+        fields.update(kappa=np32(out.kappa), nu=np32(out.nu), L=np32(out.L))
+    elif method == "hetero":
+        fields["var"] = np32(out.var_axes[..., 0])
+    elif method != "backbone":
+        var = np32(out.var_axes)
+        cov = np.zeros(var.shape + (3,), np.float32)
+        idx = np.arange(3)
+        cov[..., idx, idx] = var
+        fields["cov"] = cov
+    return Prediction(points=points, valid=valid, source=source, **fields)
+
+
+def _factory(method: str):
+    def make(**options) -> EmbeddedPredictor:
+        return EmbeddedPredictor(method=method, **options)
+
+    make.__name__ = make.__qualname__ = f"make_{method}_predictor"
+    make.__doc__ = f"``EmbeddedPredictor(method={method!r}, **options)``."
+    return make
+
+
+Trust3RPredictor = _factory("trust3r")
+BackboneConfPredictor = _factory("backbone")
+HeteroPredictor = _factory("hetero")
+MCDropoutPredictor = _factory("mc_dropout")
+EnsemblePredictor = _factory("ensemble")
+NIGPredictor = _factory("nig")
+
+#: Registry name -> lazy factory path, for ``uncertainty.predictors.PREDICTORS``.
+PREDICTOR_NAMES: dict[str, str] = {
+    "trust3r": "uncertainty.trust3r_predictor:Trust3RPredictor",
+    "backbone_conf": "uncertainty.trust3r_predictor:BackboneConfPredictor",
+    "hetero": "uncertainty.trust3r_predictor:HeteroPredictor",
+    "mc_dropout": "uncertainty.trust3r_predictor:MCDropoutPredictor",
+    "ensemble": "uncertainty.trust3r_predictor:EnsemblePredictor",
+    "xyz_nig": "uncertainty.trust3r_predictor:NIGPredictor",
+}
