@@ -33,6 +33,7 @@ class LoopConfig:
     max_dist: float = 0.6  # metres between keyframe position estimates
     max_angle_deg: float = 40.0
     min_gap: int = 6  # keyframes between the pair
+    every: int = 2  # attempt a loop closure on every this-many-th new keyframe
     max_candidates: int = 3  # nearest candidates scored by ORB matches per new keyframe
     min_matches: int = 40  # ORB cross-checked matches (appearance test)
     min_inlier_fraction: float = 0.5  # dense verification
@@ -61,6 +62,7 @@ class PipelineConfig:
     # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
     # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
     stamp: str = "depth"
+    prefetch: int = 2  # frames read ahead in a background thread (0: read in the loop)
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,50 @@ class RunResult:
     @property
     def fps(self) -> float:
         return float(len(self.timestamps) / self.seconds) if self.seconds > 0 else float("nan")
+
+
+def prefetch(frames: Iterable[Frame], depth: int = 2):
+    """Iterate ``frames`` with the next ``depth`` read ahead in a background thread.
+
+    Reading a TUM frame is PNG decoding, undistortion and resizing in OpenCV, which releases
+    the GIL, so it overlaps with tracking on a second core. Exceptions are re-raised in order.
+    """
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    done = object()
+    stop = threading.Event()
+
+    def produce():
+        try:
+            for f in frames:
+                if stop.is_set():
+                    return
+                q.put(("frame", f))
+        except BaseException as exc:  # handed to the consumer
+            q.put(("error", exc))
+            return
+        q.put(("done", done))
+
+    worker = threading.Thread(target=produce, daemon=True, name="frame-prefetch")
+    worker.start()
+    try:
+        while True:
+            kind, item = q.get()
+            if kind == "frame":
+                yield item
+            elif kind == "error":
+                raise item
+            else:
+                return
+    finally:
+        stop.set()
+        while worker.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                worker.join(timeout=0.05)
 
 
 class _Writer:
@@ -182,8 +228,9 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         graph.add_keyframe(kf_id, T_w_c)
         return new
 
+    source = prefetch(frames, config.prefetch) if config.prefetch > 0 else iter(frames)
     try:
-        for frame in frames:
+        for frame in source:
             t0 = time.perf_counter()
             pred = predictor.predict(frame)
             n_valid = int(pred.valid.sum())
@@ -312,7 +359,7 @@ def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyfra
     matches (appearance), then verified geometrically: PnP-RANSAC initialisation followed by
     the dense weighted alignment, accepted on its inlier fraction and residual.
     """
-    if not cfg.enabled:
+    if not cfg.enabled or new.kf_id % max(1, cfg.every):
         return 0
     cands = graph.loop_candidates(new.kf_id, max_dist_m=cfg.max_dist,
                                   max_angle_deg=cfg.max_angle_deg, min_gap=cfg.min_gap)

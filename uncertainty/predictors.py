@@ -187,6 +187,7 @@ PredictorFactory = Callable[..., Predictor]
 PREDICTORS: dict[str, PredictorFactory | str] = {
     "sensor": SensorPredictor,
     "npz": NpzPredictor,
+    "trust3r": "uncertainty.trust3r_predictor:Trust3RPredictor",  # method=: baselines
 }
 
 

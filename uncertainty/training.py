@@ -361,12 +361,12 @@ def evaluate_backbone(model: RGBDBackbone, frames: FrameSet, *, alpha: float = 0
     Returns:
         conf_loss: DUSt3R loss averaged over frames; point_mae: mean ||X0 - x_gt|| (m) over
         gt-valid pixels (per frame, then averaged); sensor_mae: the same for the raw
-        sensor points where the sensor has depth (reference); fill_mae: X0 error on pixels
-        where the sensor has no depth.
+        sensor points where the sensor has depth (reference); measured_mae: X0 error on
+        those same pixels; fill_mae: X0 error on pixels where the sensor has no depth.
     """
     model.eval()
     acc: dict[str, list[float]] = {"conf_loss": [], "point_mae": [], "sensor_mae": [],
-                                   "fill_mae": []}
+                                   "measured_mae": [], "fill_mae": []}
     for start in range(0, len(frames), batch):
         idx = slice(start, min(start + batch, len(frames)))
         rgb, depth, gt, K = frames_to_tensors(frames, idx)
@@ -381,6 +381,7 @@ def evaluate_backbone(model: RGBDBackbone, frames: FrameSet, *, alpha: float = 0
             acc["point_mae"].append(float(err[v].mean()))
             has = v & (depth[b] > 0)
             acc["sensor_mae"].append(float((sensor[b] - x_gt[b]).norm(dim=-1)[has].mean()))
+            acc["measured_mae"].append(float(err[has].mean()))
             hole = v & ~(depth[b] > 0)
             if hole.any():
                 acc["fill_mae"].append(float(err[hole].mean()))
@@ -602,7 +603,8 @@ def head_loss(kind: str, model: nn.Module, features: Tensor, X0: Tensor, x_gt: T
 
 
 def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrainConfig,
-               seed: int, progress: ProgressFn | None) -> nn.Module:
+               seed: int, progress: ProgressFn | None,
+               on_epoch: Callable[[int], object] | None = None) -> nn.Module:
     torch.manual_seed(seed)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(train) / config.batch))
@@ -621,6 +623,8 @@ def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrain
             sched.step()
             if progress is not None:
                 progress(1, {"loss": float(loss), **parts})
+        if on_epoch is not None:
+            on_epoch(epoch + 1)
     return model.eval()
 
 
@@ -679,7 +683,13 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
                 _save_state(state_path, {"model": model.state_dict(), "done": k + 1,
                                          "history": history})
     else:
-        _train_one(config.kind, model, train, config, config.seed, progress)
+        def on_epoch(epoch: int) -> None:
+            if val is not None and config.val_every and epoch % config.val_every == 0 and (
+                    epoch < config.epochs):
+                history["val"].append((epoch, evaluate_head(config.kind, model, val, config)))
+                logger.info("%s epoch %d: %s", config.kind, epoch, history["val"][-1][1])
+
+        _train_one(config.kind, model, train, config, config.seed, progress, on_epoch)
     if val is not None:
         history["val"].append((config.epochs, evaluate_head(config.kind, model, val, config)))
     history["time_s"] = time.perf_counter() - t0
@@ -763,8 +773,10 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out-dir", default="uncertainty/checkpoints", help="shipped checkpoints")
     p.add_argument("--backbone-steps", type=int, default=BackboneTrainConfig.steps)
     p.add_argument("--head-epochs", type=int, default=HeadTrainConfig.epochs)
+    p.add_argument("--baseline-epochs", type=int, default=None,
+                   help="epochs of the baseline heads (default: --head-epochs)")
     p.add_argument("--ensemble-epochs", type=int, default=None,
-                   help="epochs per ensemble member (default: --head-epochs)")
+                   help="epochs per ensemble member (default: --baseline-epochs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     return p.parse_args(argv)
@@ -810,6 +822,8 @@ def main(argv: list[str] | None = None) -> int:
             feats = {k: precompute_features(backbone, data[k]) for k in ("train", "val", "check")}
             for kind in heads:
                 epochs = args.head_epochs
+                if kind != "trust3r" and args.baseline_epochs:
+                    epochs = args.baseline_epochs
                 if kind == "ensemble" and args.ensemble_epochs:
                     epochs = args.ensemble_epochs
                 cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,

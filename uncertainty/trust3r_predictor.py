@@ -366,10 +366,14 @@ def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
 
 def _factory(method: str):
     def make(**options) -> EmbeddedPredictor:
-        return EmbeddedPredictor(method=method, **options)
+        if "config" not in options:
+            options.setdefault("method", method)
+        return EmbeddedPredictor(**options)
 
     make.__name__ = make.__qualname__ = f"make_{method}_predictor"
-    make.__doc__ = f"``EmbeddedPredictor(method={method!r}, **options)``."
+    make.__doc__ = (f"``EmbeddedPredictor(method={method!r}, **options)``; a ``method`` "
+                    "option picks another method (``make_predictor('trust3r', "
+                    "method='ensemble')``).")
     return make
 
 
@@ -380,7 +384,9 @@ MCDropoutPredictor = _factory("mc_dropout")
 EnsemblePredictor = _factory("ensemble")
 NIGPredictor = _factory("nig")
 
-#: Registry name -> lazy factory path, for ``uncertainty.predictors.PREDICTORS``.
+#: Registry name -> lazy factory path. ``uncertainty.predictors.PREDICTORS`` registers
+#: "trust3r"; the baselines are reachable as ``make_predictor("trust3r", method=...)`` or by
+#: registering these names too.
 PREDICTOR_NAMES: dict[str, str] = {
     "trust3r": "uncertainty.trust3r_predictor:Trust3RPredictor",
     "backbone_conf": "uncertainty.trust3r_predictor:BackboneConfPredictor",

@@ -40,7 +40,8 @@ import torch
 from datasets.errors import Trust3RError
 from datasets.synthetic_scene import Material
 from uncertainty import metrics
-from uncertainty.torch_dist import gaussian_nll, nig_decompose, niw_logpdf
+from uncertainty.torch_dist import gaussian_nll, niw_logpdf
+from uncertainty.training import FrameSet, frames_to_tensors, gt_points
 from uncertainty.trust3r_predictor import (
     METHODS,
     READOUTS,
@@ -49,7 +50,6 @@ from uncertainty.trust3r_predictor import (
     load_head,
     run_method,
 )
-from uncertainty.training import FrameSet, frames_to_tensors, gt_points
 
 logger = logging.getLogger(__name__)
 

@@ -1,0 +1,181 @@
+"""Tests of uncertainty/training.py: data loading, augmentation, tiny training runs that
+reduce each loss, resumable state files and the checkpoint manifest."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from uncertainty.backbone import BackboneConfig, unproject_depth
+from uncertainty.heads import HeadConfig
+from uncertainty.training import (
+    HEAD_KINDS,
+    AugmentConfig,
+    BackboneTrainConfig,
+    HeadTrainConfig,
+    TrainingError,
+    augment_sample,
+    build_head,
+    evaluate_backbone,
+    evaluate_head,
+    load_synthetic_frames,
+    precompute_features,
+    save_model,
+    train_backbone,
+    train_head,
+)
+from uncertainty.trust3r_predictor import CheckpointError, load_verified_state
+
+torch.set_num_threads(1)
+
+TINY = BackboneConfig(c2=4, c4=8, c8=8, c1=4)
+AUG = AugmentConfig(crop=(32, 48), max_hole_px=12)
+
+
+@pytest.fixture(scope="module")
+def tiny_frames(tmp_path_factory):
+    """6 synthetic 64x48 frames (2 sequences, seeds outside the shipped splits)."""
+    from datasets.synthetic import SyntheticConfig, generate_sequence
+
+    root = tmp_path_factory.mktemp("tiny")
+    folders = [
+        generate_sequence(root / f"s{seed}", frames=3, seed=seed,
+                          config=SyntheticConfig(width=64, height=48, fps=3.0))
+        for seed in (31, 32)
+    ]
+    return load_synthetic_frames(folders)
+
+
+def test_load_synthetic_frames(tiny_frames):
+    f = tiny_frames
+    assert len(f) == 6 and f.rgb.shape == (6, 48, 64, 3) and f.rgb.dtype == np.uint8
+    assert f.depth.shape == f.gt_depth.shape == (6, 48, 64)
+    assert f.material.shape == (6, 48, 64) and f.K.shape == (6, 3, 3)
+    assert (f.gt_depth > 0).mean() > 0.9
+    both = (f.depth > 0) & (f.gt_depth > 0)
+    # The sensor model is noisy but close to the ground truth on most pixels.
+    assert np.median(np.abs(f.depth - f.gt_depth)[both]) < 0.05
+
+
+def test_load_rejects_non_synthetic_folder(tmp_path):
+    with pytest.raises(Exception, match="not found|no gt_depth|not a synthetic"):
+        load_synthetic_frames([tmp_path / "missing"])
+
+
+def test_augment_keeps_points_consistent_with_K(tiny_frames):
+    f = tiny_frames
+    rng = np.random.default_rng(3)
+    for flip in (0.0, 1.0):
+        cfg = AugmentConfig(crop=(32, 48), hflip=flip, depth_noise=0.0, max_holes=0)
+        rgb, depth, gt, K = augment_sample(f.rgb[0], f.depth[0], f.gt_depth[0], f.K[0], rng,
+                                           cfg)
+        assert rgb.shape == (32, 48, 3) and depth.shape == gt.shape == (32, 48)
+        assert 0.0 <= rgb.min() and rgb.max() <= 1.0
+        pts = unproject_depth(torch.from_numpy(gt)[None], torch.from_numpy(K)[None])[0].numpy()
+        full = unproject_depth(torch.from_numpy(f.gt_depth[:1]), torch.from_numpy(f.K[:1]))
+        full = full[0].numpy().reshape(-1, 3)
+        # Each augmented point is an original point, with x mirrored under a flip.
+        if flip:
+            pts = pts * np.array([-1.0, 1.0, 1.0], np.float32)
+        d = np.abs(full[None, :, :] - pts.reshape(-1, 1, 3)[::97]).max(-1).min(-1)
+        assert d.max() < 1e-4
+    with pytest.raises(TrainingError, match="crop"):
+        augment_sample(f.rgb[0], f.depth[0], f.gt_depth[0], f.K[0], rng,
+                       AugmentConfig(crop=(64, 64)))
+
+
+def test_tiny_backbone_training_reduces_the_confidence_loss(tiny_frames, tmp_path):
+    cfg = BackboneTrainConfig(model=TINY, augment=AUG, steps=40, batch=2, lr=3e-3,
+                              val_every=0, save_every=20)
+    torch.manual_seed(cfg.seed)
+    from uncertainty.backbone import RGBDBackbone
+
+    before = evaluate_backbone(RGBDBackbone(TINY), tiny_frames)
+    model, hist = train_backbone(train=tiny_frames, val=tiny_frames, config=cfg,
+                                 work_dir=tmp_path)
+    after = hist["val"][-1][1]
+    # Deterministic (seeded) run; the tiny net improves by ~6% in 40 steps.
+    assert after["conf_loss"] < 0.97 * before["conf_loss"], (before, after)
+    assert (tmp_path / "backbone_state.pt").is_file()
+
+
+def test_backbone_training_resumes_exactly(tiny_frames, tmp_path):
+    cfg = BackboneTrainConfig(model=TINY, augment=AUG, steps=6, batch=2, val_every=0,
+                              save_every=3)
+    ref, _ = train_backbone(train=tiny_frames, val=None, config=cfg, work_dir=None)
+
+    class Stop(Exception):
+        pass
+
+    calls = []
+
+    def interrupt(n, info):
+        calls.append(n)
+        if len(calls) == 4:  # after step 4; the state file holds step 3
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_backbone(train=tiny_frames, val=None, config=cfg, work_dir=tmp_path,
+                       progress=interrupt)
+    resumed, hist = train_backbone(train=tiny_frames, val=None, config=cfg, work_dir=tmp_path)
+    for (k, a), b in zip(ref.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=k)
+
+
+@pytest.fixture(scope="module")
+def tiny_features(tiny_frames):
+    torch.manual_seed(0)
+    from uncertainty.backbone import RGBDBackbone
+
+    backbone = RGBDBackbone(TINY)
+    with torch.no_grad():  # a non-trivial "trained" backbone: some depth correction
+        backbone.out.weight.normal_(std=0.05)
+    return precompute_features(backbone.eval(), tiny_frames)
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+def test_tiny_head_training_reduces_its_loss(kind, tiny_features):
+    head = HeadConfig(in_channels=TINY.feature_channels, hidden=8, num_layers=1, upsample=8,
+                      dropout=0.1 if kind == "mc_dropout" else 0.0)
+    cfg = HeadTrainConfig(kind=kind, head=head, epochs=25, batch=3, base_lr=3e-2,
+                          ensemble_k=2)
+    torch.manual_seed(cfg.seed)
+    before = evaluate_head(kind, build_head(kind, head, ensemble_k=2), tiny_features, cfg)
+    model, hist = train_head(train=tiny_features, val=tiny_features, config=cfg)
+    after = hist["val"][-1][1]
+    assert np.isfinite(after["loss"])
+    assert after["loss"] < before["loss"] - 0.02 * abs(before["loss"]), (before, after)
+    assert not model.training
+
+
+def test_head_config_validation():
+    head = HeadConfig(in_channels=16)
+    with pytest.raises(Exception, match="unknown head kind"):
+        HeadTrainConfig(kind="nope", head=head)
+    with pytest.raises(TrainingError, match="dropout"):
+        HeadTrainConfig(kind="mc_dropout", head=head)
+    assert HeadTrainConfig(kind="trust3r", head=head, batch=5).lr == pytest.approx(1.5e-4)
+
+
+def test_save_model_writes_a_verifiable_manifest(tmp_path):
+    head = HeadConfig(in_channels=16, hidden=8, num_layers=1, upsample=8)
+    cfg = HeadTrainConfig(kind="hetero", head=head)
+    model = build_head("hetero", head)
+    hist = {"val": [(1, {"loss": 1.5})], "time_s": 2.0, "steps": 3}
+    path = save_model(tmp_path, "hetero", model, kind="hetero", config=cfg, history=hist,
+                      data={"train": {"seeds": [1]}}, check_metrics={"loss": 1.25})
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    entry = manifest["models"]["hetero"]
+    assert entry["file"] == path.name and entry["val_metrics"] == {"loss": 1.5}
+    assert entry["config"]["head"]["hidden"] == 8 and entry["bytes"] == path.stat().st_size
+    state, _ = load_verified_state("hetero", tmp_path)
+    assert state.keys() == model.state_dict().keys()
+    raw = bytearray(path.read_bytes())
+    raw[-20] ^= 0xFF
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match=r"sha256 mismatch, expected [0-9a-f]{64}, "
+                                              r"got [0-9a-f]{64}"):
+        load_verified_state("hetero", tmp_path)
