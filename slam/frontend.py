@@ -107,6 +107,15 @@ class Keyframe:
     kp_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     kp_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
 
+    def __post_init__(self):
+        # Flat float64 copies for the per-iteration gathers of the tracker (1-D indexing of
+        # contiguous rows is several times faster than 2-D fancy indexing plus a cast).
+        H, W = self.pred.valid.shape
+        self.width = W
+        self.points_flat = np.ascontiguousarray(self.pred.points, np.float64).reshape(H * W, 3)
+        self.valid_flat = np.ascontiguousarray(self.pred.valid).reshape(H * W)
+        self.normals_flat = np.ascontiguousarray(self.normals, np.float64).reshape(H * W, 3)
+
 
 @dataclass(frozen=True)
 class TrackResult:
@@ -401,12 +410,10 @@ class Tracker:
             inside = front & (u0 >= 0) & (u0 < Wk - 1) & (v0 >= 0) & (v0 < Hk - 1)
             u0, v0 = np.where(inside, u0, 0), np.where(inside, v0, 0)
             au, av = (uf - u0)[:, None], (vf - v0)[:, None]
-            P = kf.pred.points
-            q00, q01 = P[v0, u0].astype(np.float64), P[v0, u0 + 1].astype(np.float64)
-            q10, q11 = P[v0 + 1, u0].astype(np.float64), P[v0 + 1, u0 + 1].astype(np.float64)
+            P, V, i00 = kf.points_flat, kf.valid_flat, v0 * Wk + u0
+            q00, q01, q10, q11 = P[i00], P[i00 + 1], P[i00 + Wk], P[i00 + Wk + 1]
             q = (1 - av) * ((1 - au) * q00 + au * q01) + av * ((1 - au) * q10 + au * q11)
-            V = kf.pred.valid
-            all_valid = V[v0, u0] & V[v0, u0 + 1] & V[v0 + 1, u0] & V[v0 + 1, u0 + 1]
+            all_valid = V[i00] & V[i00 + 1] & V[i00 + Wk] & V[i00 + Wk + 1]
             z00, z01, z10, z11 = q00[:, 2], q01[:, 2], q10[:, 2], q11[:, 2]
             zmin = np.minimum(np.minimum(z00, z01), np.minimum(z10, z11))
             zmax = np.maximum(np.maximum(z00, z01), np.maximum(z10, z11))
@@ -419,9 +426,9 @@ class Tracker:
             vi = np.round(vf).astype(np.int64)
             inside = front & (ui >= 0) & (ui < Wk) & (vi >= 0) & (vi < Hk)
             ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
-            q = kf.pred.points[vi, ui].astype(np.float64)
-            kf_valid = kf.pred.valid[vi, ui]
-        n_i = kf.normals[vi, ui].astype(np.float64)
+            q = kf.points_flat[vi * Wk + ui]
+            kf_valid = kf.valid_flat[vi * Wk + ui]
+        n_i = kf.normals_flat[vi * Wk + ui]
         n_j = samples["n"] @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
