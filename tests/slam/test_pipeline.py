@@ -124,3 +124,15 @@ def test_pipeline_accuracy_on_synthetic(synthetic_small):
     assert res.keyframes >= 2
     assert m.ate_rmse < 0.02, m.ate_rmse
     assert np.all(np.diff(res.timestamps) > 0)
+
+
+def test_between_summary_backend_option(synthetic_small):
+    from slam.backend import BackendConfig
+
+    seq = TumSequence(synthetic_small)
+    base = PipelineConfig()
+    cfg = dataclasses.replace(base, backend=dataclasses.replace(base.backend, factor="between"))
+    assert isinstance(cfg.backend, BackendConfig)
+    res = run_slam(seq, make_predictor("sensor"), cfg)
+    m = evaluate(res.timestamps, res.T_w_c, *seq.groundtruth)
+    assert m.ate_rmse < 0.02, m.ate_rmse

@@ -1,0 +1,47 @@
+"""Config files map onto the frozen dataclasses and reject unknown keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from slam.config import ConfigError, config_from_dict, load_config
+from slam.frontend import TrackingLevel
+from slam.pipeline import PipelineConfig
+
+
+def test_nested_sections_and_levels(tmp_path):
+    path = tmp_path / "cfg.yaml"
+    path.write_text(
+        "frontend:\n  tangent_sigma: 0.03\n  levels:\n"
+        "    - {stride: 8, max_dist: 0.2, iterations: 5}\n"
+        "    - {stride: 4, max_dist: 0.05, iterations: 3}\n"
+        "backend:\n  factor: between\nloops:\n  enabled: false\nstamp: rgb\n")
+    cfg = load_config(path, base=PipelineConfig())
+    assert cfg.frontend.tangent_sigma == 0.03
+    assert cfg.frontend.levels == (TrackingLevel(8, 0.2, 5), TrackingLevel(4, 0.05, 3))
+    assert cfg.backend.factor == "between"
+    assert cfg.backend.info_scale == PipelineConfig().backend.info_scale  # untouched default
+    assert cfg.loops.enabled is False and cfg.stamp == "rgb"
+    assert cfg.frontend.scheme == PipelineConfig().frontend.scheme
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"frontend": {"tangent_sigmaa": 0.1}},
+     r"config.frontend: unknown key\(s\) \['tangent_sigmaa'\]"),
+    ({"bogus": 1}, r"config: unknown key\(s\) \['bogus'\]"),
+    ({"frontend": {"min_inliers": 1.5}}, "config.frontend.min_inliers: expected an integer"),
+    ({"loops": {"enabled": "yes"}}, "config.loops.enabled: expected true/false"),
+    ({"backend": {"factor": "sparse"}}, "unknown 'sparse'"),
+])
+def test_bad_values_are_named(data, message):
+    with pytest.raises(Exception, match=message):
+        config_from_dict(data, base=PipelineConfig())
+
+
+def test_missing_and_unparsable_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(ConfigError, match="bad.json: cannot parse"):
+        load_config(bad)
