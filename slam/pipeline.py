@@ -63,6 +63,7 @@ class PipelineConfig:
     # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
     stamp: str = "depth"
     prefetch: int = 2  # frames read ahead in a background thread (0: read in the loop)
+    marginals: bool = False  # compute every keyframe's 6x6 marginal covariance at the end
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,8 @@ class RunResult:
         frame_seconds: (N,) per-frame processing time (prediction + tracking + backend).
         events: tracking events in order.
         peak_memory_mb: peak traced Python memory if requested, else None.
+        keyframe_covariances: kf_id -> (6, 6) marginal covariance of T_w_kf in GTSAM's
+            [rotation, translation] tangent order (rad^2, m^2), if requested, else None.
     """
 
     timestamps: np.ndarray
@@ -99,6 +102,7 @@ class RunResult:
     frame_seconds: np.ndarray
     events: tuple[TrackingEvent, ...]
     peak_memory_mb: float | None = None
+    keyframe_covariances: dict[int, np.ndarray] | None = None
 
     @property
     def fps(self) -> float:
@@ -333,6 +337,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         if graph.num_keyframes > 1 and config.backend.final_batch:
             graph.optimize_batch()
         kf_poses = graph.poses() if graph.num_keyframes else {}
+        covariances = ({k: graph.marginal_covariance(k) for k in kf_poses}
+                       if config.marginals and kf_poses else None)
         T_final = np.stack([orthonormalize(kf_poses[k] @ T) if k >= 0 else T
                             for k, T in anchors])
         seconds = time.perf_counter() - t_start
@@ -347,7 +353,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     return RunResult(timestamps=np.asarray(stamps), T_w_c=T_final, keyframe_poses=kf_poses,
                      keyframes=graph.num_keyframes, loop_closures=graph.num_loop_closures,
                      seconds=seconds, frame_seconds=np.asarray(frame_seconds),
-                     events=tuple(events), peak_memory_mb=peak)
+                     events=tuple(events), peak_memory_mb=peak,
+                     keyframe_covariances=covariances)
 
 
 def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyframe],

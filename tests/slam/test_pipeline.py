@@ -136,3 +136,16 @@ def test_between_summary_backend_option(synthetic_small):
     res = run_slam(seq, make_predictor("sensor"), cfg)
     m = evaluate(res.timestamps, res.T_w_c, *seq.groundtruth)
     assert m.ate_rmse < 0.02, m.ate_rmse
+
+
+def test_keyframe_marginal_covariances(synthetic_small):
+    seq = TumSequence(synthetic_small, max_frames=20)
+    res = run_slam(seq, make_predictor("sensor"), PipelineConfig(marginals=True))
+    covs = res.keyframe_covariances
+    assert set(covs) == set(res.keyframe_poses) and len(covs) >= 2
+    for cov in covs.values():
+        assert cov.shape == (6, 6) and np.allclose(cov, cov.T)
+        assert np.linalg.eigvalsh(cov).min() > 0
+    # Uncertainty grows away from the anchored first keyframe.
+    last = max(covs)
+    assert np.trace(covs[last]) > np.trace(covs[0])
