@@ -440,7 +440,7 @@ def train_backbone(*, train: FrameSet, val: FrameSet | None, config: BackboneTra
         sched.step()
         step += 1
         if progress is not None:
-            progress(1, {"loss": float(loss)})
+            progress(1, {"loss": float(loss.detach())})
         last = step == config.steps
         if val is not None and (last or (config.val_every and step % config.val_every == 0)):
             history["val"].append((step, evaluate_backbone(model, val, alpha=config.alpha)))
@@ -541,6 +541,8 @@ class HeadTrainConfig:
         ensemble_k: members of the deep ensemble (paper K = 5).
         mc_samples: stochastic passes of MC dropout at test time (paper T = 16).
         val_every: epochs between validations (0: only at the end).
+        crop_cells: (rows, cols) of feature cells of a random crop per step (pixels x
+            ``head.upsample``), the analogue of the paper's random crops; None: full frames.
     """
 
     kind: str
@@ -555,6 +557,7 @@ class HeadTrainConfig:
     ensemble_k: int = 5
     mc_samples: int = 16
     val_every: int = 5
+    crop_cells: tuple[int, int] | None = (12, 16)
 
     def __post_init__(self):
         if self.kind not in HEAD_KINDS:
@@ -594,12 +597,25 @@ def head_loss(kind: str, model: nn.Module, features: Tensor, X0: Tensor, x_gt: T
     """
     if kind == "trust3r":
         terms = niw_loss_terms(model(features, X0), x_gt, valid, config.niw_loss)
-        return terms.total, {"nll": float(terms.nll), "evidence": float(terms.evidence)}
+        return terms.total, {"nll": float(terms.nll.detach()),
+                             "evidence": float(terms.evidence.detach())}
     if kind == "nig":
         loss = nig_loss(model(features, X0), x_gt, valid, config.nig_loss)
         return loss, {}
     loss = gaussian_nll_loss(model(features, X0), x_gt, valid)
     return loss, {}
+
+
+def _crop_slices(data: FeatureSet, config: HeadTrainConfig, rng: np.random.Generator
+                 ) -> tuple[slice, slice, slice, slice]:
+    """Feature-cell and pixel slices of one random crop (the whole frame if no crop)."""
+    h, w = data.features.shape[-2:]
+    ch, cw = config.crop_cells or (h, w)
+    ch, cw = min(ch, h), min(cw, w)
+    y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    f = config.head.upsample
+    return (slice(y0, y0 + ch), slice(x0, x0 + cw), slice(f * y0, f * (y0 + ch)),
+            slice(f * x0, f * (x0 + cw)))
 
 
 def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrainConfig,
@@ -614,15 +630,17 @@ def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrain
         order = np.random.default_rng([seed, epoch]).permutation(len(train))
         for s in range(steps_per_epoch):
             idx = torch.from_numpy(order[s * config.batch:(s + 1) * config.batch])
-            loss, parts = head_loss(kind, model, train.features[idx], train.X0[idx],
-                                    train.x_gt[idx], train.valid[idx], config)
+            fy, fx, py, px = _crop_slices(train, config, np.random.default_rng([seed, epoch, s]))
+            loss, parts = head_loss(kind, model, train.features[idx][..., fy, fx],
+                                    train.X0[idx][:, py, px], train.x_gt[idx][:, py, px],
+                                    train.valid[idx][:, py, px], config)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
             if progress is not None:
-                progress(1, {"loss": float(loss), **parts})
+                progress(1, {"loss": float(loss.detach()), **parts})
         if on_epoch is not None:
             on_epoch(epoch + 1)
     return model.eval()

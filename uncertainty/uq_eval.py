@@ -40,7 +40,7 @@ import torch
 from datasets.errors import Trust3RError
 from datasets.synthetic_scene import Material
 from uncertainty import metrics
-from uncertainty.torch_dist import gaussian_nll, niw_logpdf
+from uncertainty.torch_dist import gaussian_nll, nig_nll, niw_logpdf
 from uncertainty.training import FrameSet, frames_to_tensors, gt_points
 from uncertainty.trust3r_predictor import (
     METHODS,
@@ -81,8 +81,6 @@ def _nll_map(method: str, out: MethodOutput, x_gt: torch.Tensor, head_out=None
     if method in ("hetero", "mc_dropout", "ensemble"):
         return gaussian_nll(x_gt, out.points, out.var_axes)
     if method == "nig":
-        from uncertainty.torch_dist import nig_nll
-
         return nig_nll(x_gt, head_out.gamma, head_out.v, head_out.alpha, head_out.beta).sum(-1)
     return None
 
