@@ -28,7 +28,8 @@ see the same room and path. Parts, each written into ``OUT/scaling.json`` as it 
 ``backend``
     ``PoseGraph`` problems with the dense factor replayed keyframe by keyframe as the
     pipeline builds them, on keyframes placed along the sequence's ground-truth path
-    (as many as the longest run made). Odometry edges carry ``max_points_per_edge``
+    (``--backend-keyframes``, by default 4x as many as the longest run made, so that the
+    run's own size is the K/4 prefix). Odometry edges carry ``max_points_per_edge``
     synthetic correspondences drawn from a noisy relative pose (so the chain drifts);
     loop edges are proposed by ``PoseGraph.loop_candidates`` with ``LoopConfig``'s
     thresholds on every ``every``-th keyframe (the nearest one is always accepted: there
@@ -476,12 +477,16 @@ def write_plots(results: dict, out: Path) -> list[Path]:
 
     written = []
 
-    def figure(name: str, draw, *, logx: bool = False) -> None:
-        fig = Figure(figsize=(6, 4), layout="constrained")
-        ax = fig.subplots()
-        draw(ax)
-        if logx:
-            ax.set_xscale("log")
+    def figure(name: str, *draws, ticks=None) -> None:
+        fig = Figure(figsize=(6 * len(draws), 4), layout="constrained")
+        for ax, draw in zip(np.atleast_1d(fig.subplots(1, len(draws))), draws, strict=True):
+            draw(ax)
+            for line in ax.get_lines():
+                line.set_marker("o" if len(line.get_xdata()) <= 12 else "")
+            if ticks is not None:  # few, spread-out sizes: log axis labelled at each
+                ax.set_xscale("log")
+                ax.set_xticks(ticks[0], ticks[1])
+                ax.minorticks_off()
         path = out / name
         fig.savefig(path, dpi=120)
         written.append(path)
@@ -493,7 +498,8 @@ def write_plots(results: dict, out: Path) -> list[Path]:
             "mean": (n, np.array([r["ms_mean"] for r in rows])),
             "median": (n, np.array([r["ms_median"] for r in rows])),
         }, xlabel="frames in the sequence", ylabel="ms per frame",
-            title="time per frame against sequence length (320x240)"), logx=True)
+            title="time per frame against sequence length (320x240)"),
+            ticks=(n, [str(int(x)) for x in n]))
         figure("length_memory.png", lambda ax: plot_curves(ax, {
             "peak RSS (VmHWM)": (n, np.array([r["vmhwm_mib"] for r in rows])),
             "peak RSS - RSS before the run": (
@@ -503,7 +509,8 @@ def write_plots(results: dict, out: Path) -> list[Path]:
                 np.array([r["traced_peak_mib"] for r in rows if r["traced_peak_mib"]]))}
                if any(r["traced_peak_mib"] for r in rows) else {}),
         }, xlabel="frames in the sequence", ylabel="MiB",
-            title="memory of a fresh process against sequence length"), logx=True)
+            title="memory of a fresh process against sequence length"),
+            ticks=(n, [str(int(x)) for x in n]))
         longest = rows[-1]
         s = np.asarray(longest["rss_samples"], float)
         if len(s) > 1:
@@ -528,9 +535,10 @@ def write_plots(results: dict, out: Path) -> list[Path]:
         figure("resolution_ms_per_frame.png", lambda ax: plot_curves(ax, {
             "mean": (px, np.array([r["ms_mean"] for r in rows])),
             "median": (px, np.array([r["ms_median"] for r in rows])),
-        }, xlabel="pixels per frame (160x120, 320x240, 640x480)", ylabel="ms per frame",
+        }, xlabel="tracking resolution (log pixels)", ylabel="ms per frame",
             title=f"time per frame against resolution ({results['resolution']['frames']} "
-                  "frames)"), logx=True)
+                  "frames)"),
+            ticks=(px, ["x".join(map(str, r["resolution"])) for r in rows]))
     if "backend" in results:
         rows = results["backend"]["rows"]
         figure("backend_update_ms.png", lambda ax: plot_curves(ax, {
@@ -546,13 +554,17 @@ def write_plots(results: dict, out: Path) -> list[Path]:
             title="batch LM time against keyframes"))
         loops = np.array([r["loops"] for r in rows], float)
         order = np.argsort(loops)
+        xlabel = f"loop closures in the {results['backend']['keyframes']}-keyframe graph"
         figure("backend_vs_loops.png", lambda ax: plot_curves(ax, {
-            "batch LM, s": (loops[order], np.array([r["batch"][-1]["seconds"]
-                                                     for r in rows])[order]),
-            "mean update(), s x 100": (loops[order], np.array([r["update_ms_mean"] / 10
+            "full graph": (loops[order], np.array([r["batch"][-1]["seconds"]
+                                                   for r in rows])[order])},
+            xlabel=xlabel, ylabel="optimize_batch(), s", title="batch LM against loops"),
+            lambda ax: plot_curves(ax, {
+                "mean over keyframes": (loops[order], np.array([r["update_ms_mean"]
                                                                 for r in rows])[order]),
-        }, xlabel=f"loop closures in the {results['backend']['keyframes']}-keyframe graph",
-            ylabel="seconds", title="backend time against loop closures"))
+                "max": (loops[order], np.array([r["update_ms_max"] for r in rows])[order])},
+                xlabel=xlabel, ylabel="iSAM2 update(), ms", title="incremental update against "
+                                                                  "loops"))
     return written
 
 
@@ -575,7 +587,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--loop-every", default="4,2,1",
                    help="loop-closure attempt periods of the backend graphs, keyframes")
     p.add_argument("--backend-keyframes", type=int, default=0,
-                   help="keyframes of the backend graphs (0: as many as the longest run)")
+                   help="keyframes of the backend graphs (0: 4x as many as the longest run)")
     return p.parse_args(argv)
 
 
@@ -615,7 +627,7 @@ def main(argv: list[str] | None = None) -> int:
             keyframes = args.backend_keyframes
             if keyframes <= 0:
                 rows = results.get("lengths", {}).get("rows", [])
-                keyframes = rows[-1]["keyframes"] if rows else args.max_frames // 9
+                keyframes = 4 * (rows[-1]["keyframes"] if rows else args.max_frames // 30)
             every = [int(x) for x in args.loop_every.split(",") if x]
             save("backend")(backend_part(folder, keyframes, every, on_row=save("backend")))
     except Trust3RError as exc:

@@ -108,13 +108,15 @@ class Keyframe:
     kp_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
 
     def __post_init__(self):
-        # Flat float64 copies for the per-iteration gathers of the tracker (1-D indexing of
-        # contiguous rows is several times faster than 2-D fancy indexing plus a cast).
+        # Flat arrays for the per-iteration gathers of the tracker: 1-D indexing of contiguous
+        # rows is several times faster than 2-D fancy indexing. Points (four bilinear gathers
+        # per iteration) are a float64 copy (1.8 MB at 320x240), which measured ~20 % faster
+        # tracking than casting after the gather; normals (one gather) stay a float32 view.
         H, W = self.pred.valid.shape
         self.width = W
         self.points_flat = np.ascontiguousarray(self.pred.points, np.float64).reshape(H * W, 3)
         self.valid_flat = np.ascontiguousarray(self.pred.valid).reshape(H * W)
-        self.normals_flat = np.ascontiguousarray(self.normals, np.float64).reshape(H * W, 3)
+        self.normals_flat = np.ascontiguousarray(self.normals).reshape(H * W, 3)
 
 
 @dataclass(frozen=True)
@@ -428,7 +430,7 @@ class Tracker:
             ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
             q = kf.points_flat[vi * Wk + ui]
             kf_valid = kf.valid_flat[vi * Wk + ui]
-        n_i = kf.normals_flat[vi * Wk + ui]
+        n_i = kf.normals_flat[vi * Wk + ui].astype(np.float64)
         n_j = samples["n"] @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
