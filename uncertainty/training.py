@@ -791,6 +791,8 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out-dir", default="uncertainty/checkpoints", help="shipped checkpoints")
     p.add_argument("--backbone-steps", type=int, default=BackboneTrainConfig.steps)
     p.add_argument("--head-epochs", type=int, default=HeadTrainConfig.epochs)
+    p.add_argument("--head-lr", type=float, default=HeadTrainConfig.base_lr,
+                   help="head lr at batch 10 (paper 3e-4; scaled by batch / 10)")
     p.add_argument("--baseline-epochs", type=int, default=None,
                    help="epochs of the baseline heads (default: --head-epochs)")
     p.add_argument("--ensemble-epochs", type=int, default=None,
@@ -845,6 +847,7 @@ def main(argv: list[str] | None = None) -> int:
                 if kind == "ensemble" and args.ensemble_epochs:
                     epochs = args.ensemble_epochs
                 cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
+                                      base_lr=args.head_lr,
                                       head=default_head_config(kind, backbone.config
                                                                .feature_channels))
                 steps = epochs * math.ceil(len(feats["train"]) / cfg.batch) * (

@@ -191,7 +191,7 @@ def _gaussian_mixture(means: list[Tensor], vars_: list[Tensor]) -> tuple[Tensor,
 
 def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None, *,
                gated_residual: bool = True, mc_samples: int = 16, mc_seed: int = 0,
-               niw_variant: str = "paper") -> MethodOutput:
+               niw_variant: str = "paper", readouts: bool = True) -> MethodOutput:
     """Apply a head family to a backbone output (no grad; caller sets eval mode).
 
     Args:
@@ -202,6 +202,8 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
         mc_samples: stochastic passes of MC dropout (paper T = 16).
         mc_seed: seed of the dropout masks (deterministic inference).
         niw_variant: decomposition variant of the NIW readouts ("paper" or "public_code").
+        readouts: trust3r only; False skips the closed-form decomposition (``unc`` empty,
+            ``var_axes`` None), which a ``Prediction`` does not need (it carries kappa, nu, L).
     """
     if method not in METHODS:
         raise UnknownNameError("embedded method", method, METHODS)
@@ -216,9 +218,11 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
     if method == "trust3r":
         out = head(feats, X0)
         kappa, nu, L = out.kappa.float(), out.nu.float(), out.L.float()
-        dec = niw_decompose(kappa, nu, L, niw_variant)
-        unc = {name: dec.readout(name) for name in ("epistemic", "total", "aleatoric")}
-        var_axes = torch.diagonal(dec.predictive, dim1=-2, dim2=-1)
+        unc, var_axes = {}, None
+        if readouts:
+            dec = niw_decompose(kappa, nu, L, niw_variant)
+            unc = {name: dec.readout(name) for name in ("epistemic", "total", "aleatoric")}
+            var_axes = torch.diagonal(dec.predictive, dim1=-2, dim2=-1)
         m = out.m.float() if gated_residual else X0
         return MethodOutput(points=m, unc=unc, kappa=kappa, nu=nu, L=L, var_axes=var_axes,
                             gate=None if out.gate is None else out.gate.float(), **common)
@@ -316,7 +320,7 @@ class EmbeddedPredictor:
             bb = self.backbone(rgb, depth, K)
             out = run_method(self.config.method, bb, self.head,
                              gated_residual=self.config.gated_residual,
-                             mc_samples=self.config.mc_samples)
+                             mc_samples=self.config.mc_samples, readouts=False)
         if ph or pw:
             out = _crop(out, H, W)
         return out

@@ -175,7 +175,7 @@ def _median_ms(fn: Callable[[], object], repeats: int) -> float:
 def measure_latency(backbone, heads: dict, frames: FrameSet, config: UQEvalConfig
                     ) -> dict[str, float]:
     """Median ms per frame (batch 1, the first frame's size): backbone fp32 and bf16, and
-    each method's heads alone (on precomputed features) and with the backbone."""
+    each method's heads on the backbone output (fp32)."""
     rgb, depth, _, K = frames_to_tensors(frames, slice(0, 1))
     n = config.latency_repeats
     out = {"backbone_fp32": _median_ms(lambda: backbone(rgb, depth, K), n)}
@@ -187,7 +187,12 @@ def measure_latency(backbone, heads: dict, frames: FrameSet, config: UQEvalConfi
     out["backbone_bf16"] = _median_ms(bf16, n)
     bb = backbone(rgb, depth, K)
     for method, head in heads.items():
-        out[f"head_{method}"] = _median_ms(lambda m=method, h=head: run_method(m, bb, h), n)
+        # What the predictor runs (no closed-form readouts), then with the readouts.
+        out[f"head_{method}"] = _median_ms(
+            lambda m=method, h=head: run_method(m, bb, h, readouts=False), n)
+        if method == "trust3r":
+            out["head_trust3r_with_readouts"] = _median_ms(lambda h=head: run_method(
+                "trust3r", bb, h), n)
     out["head_backbone_conf"] = _median_ms(lambda: run_method("backbone", bb, None), n)
     out["torch_threads"] = float(torch.get_num_threads())
     return out

@@ -1,0 +1,183 @@
+"""Tests of the shipped embedded predictor (uncertainty/trust3r_predictor.py): checkpoint
+hashes, reproduction of the manifest's check metrics, determinism and NIW constraints on
+synthetic and real frames."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from uncertainty.predictors import PREDICTORS, make_predictor
+from uncertainty.trust3r_predictor import (
+    DEFAULT_CHECKPOINT_DIR,
+    METHODS,
+    CheckpointError,
+    EmbeddedPredictor,
+    load_backbone,
+    load_head,
+    load_manifest,
+    sha256_file,
+)
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def manifest():
+    return load_manifest()
+
+
+@pytest.fixture(scope="module")
+def check_frames(tmp_path_factory):
+    """The manifest's fixed check set, regenerated (the generator is deterministic)."""
+    from uncertainty.training import CHECK_DATA, ensure_synthetic_data, load_synthetic_frames
+
+    root = tmp_path_factory.mktemp("check")
+    return load_synthetic_frames(ensure_synthetic_data(root, CHECK_DATA))
+
+
+@pytest.fixture(scope="module")
+def synthetic_frame(check_frames):
+    from datasets.frame import Frame
+
+    f = check_frames
+    return Frame(index=0, timestamp=0.0, rgb=f.rgb[1], depth=f.depth[1], K=f.K[1].astype(float))
+
+
+def test_manifest_lists_every_shipped_model_with_matching_hashes(manifest):
+    models = manifest["models"]
+    assert set(METHODS) <= set(models)
+    total = 0
+    for name, entry in models.items():
+        path = DEFAULT_CHECKPOINT_DIR / entry["file"]
+        assert sha256_file(path) == entry["sha256"], name
+        assert path.stat().st_size == entry["bytes"]
+        total += entry["bytes"]
+        assert entry["data"]["train"]["seeds"] and entry["train_time_s"] > 0
+        assert not set(entry["data"]["train"]["seeds"]) & set(entry["data"]["val"]["seeds"])
+        assert 7 not in entry["data"]["train"]["seeds"]  # run_tum's default sequence
+    assert total < 25 * 2**20
+
+
+def test_corrupted_or_missing_checkpoint_fails_clearly(tmp_path):
+    folder = tmp_path / "ckpt"
+    shutil.copytree(DEFAULT_CHECKPOINT_DIR, folder)
+    path = folder / "backbone.pt"
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError) as info:
+        load_backbone(folder)
+    msg = str(info.value)
+    assert "backbone.pt" in msg and "expected" in msg and "got" in msg
+    assert load_manifest(folder)["models"]["backbone"]["sha256"] in msg
+    (folder / "trust3r.pt").unlink()
+    with pytest.raises(CheckpointError, match=r"trust3r\.pt is missing"):
+        load_head("trust3r", folder)
+    with pytest.raises(CheckpointError, match="no model 'nope'"):
+        load_head("nope", folder)
+
+
+def test_shipped_models_reproduce_the_manifest_check_metrics(manifest, check_frames):
+    from uncertainty.heads import HeadConfig
+    from uncertainty.training import (
+        HeadTrainConfig,
+        evaluate_backbone,
+        evaluate_head,
+        precompute_features,
+    )
+
+    backbone = load_backbone()
+    got = evaluate_backbone(backbone, check_frames)
+    want = manifest["models"]["backbone"]["check_metrics"]
+    for key in ("conf_loss", "point_mae"):
+        assert got[key] == pytest.approx(want[key], rel=1e-3, abs=1e-5), key
+    # Where the sensor measured, the refined points beat the raw sensor points.
+    assert got["measured_mae"] < got["sensor_mae"]
+    feats = precompute_features(backbone, check_frames)
+    for kind in set(manifest["models"]) - {"backbone"}:
+        head, entry = load_head(kind)
+        cfg = entry["config"]
+        tc = HeadTrainConfig(kind=kind, head=HeadConfig(**cfg["head"]),
+                             ensemble_k=cfg["ensemble_k"])
+        got = evaluate_head(kind, head, feats, tc)
+        assert got["loss"] == pytest.approx(entry["check_metrics"]["loss"], rel=1e-3,
+                                            abs=1e-5), kind
+
+
+def _check_niw(pred, shape):
+    assert pred.points.shape == shape + (3,) and pred.points.dtype == np.float32
+    assert pred.valid.mean() > 0.9
+    for name in ("points", "conf", "kappa", "nu", "L"):
+        assert np.isfinite(getattr(pred, name)).all(), name
+    assert (pred.conf >= 1).all() and (pred.kappa > 0).all() and (pred.nu > 4).all()
+    L = pred.L
+    assert np.all(L[..., 0, 1] == 0) and np.all(L[..., 0, 2] == 0) and np.all(L[..., 1, 2] == 0)
+    assert (np.diagonal(L, axis1=-2, axis2=-1) > 0).all()
+
+
+def test_trust3r_prediction_is_deterministic_and_valid(synthetic_frame):
+    pred = EmbeddedPredictor(method="trust3r")
+    a, b = pred.predict(synthetic_frame), pred.predict(synthetic_frame)
+    _check_niw(a, (240, 320))
+    for name in ("points", "conf", "kappa", "nu", "L"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.source == "trust3r"
+    z = a.points[..., 2][a.valid]
+    gt = synthetic_frame.depth[a.valid]
+    assert np.median(np.abs(z - gt)[gt > 0]) < 0.05  # metres; the mean is a real pointmap
+
+
+def test_mc_dropout_is_deterministic_and_leaves_the_global_rng_alone(synthetic_frame):
+    pred = make_predictor("trust3r", method="mc_dropout")
+    state = torch.random.get_rng_state()
+    a, b = pred.predict(synthetic_frame), pred.predict(synthetic_frame)
+    assert torch.equal(state, torch.random.get_rng_state())
+    assert np.array_equal(a.cov, b.cov) and np.array_equal(a.points, b.points)
+    diag = np.diagonal(a.cov, axis1=-2, axis2=-1)
+    assert (diag > 0).all() and np.isfinite(a.cov).all()
+
+
+@pytest.mark.parametrize("name", ["backbone", "hetero", "ensemble", "nig"])
+def test_baseline_predictors_fill_their_fields(name, synthetic_frame):
+    pred = make_predictor("trust3r", method=name).predict(synthetic_frame)
+    assert pred.source == f"embedded_{name}"
+    assert pred.conf is not None and (pred.conf >= 1).all()
+    if name == "hetero":
+        assert pred.var is not None and (pred.var > 0).all()
+    elif name != "backbone":
+        assert pred.cov is not None and (np.diagonal(pred.cov, axis1=-2, axis2=-1) > 0).all()
+
+
+def test_odd_resolution_is_padded_and_cropped(synthetic_frame):
+    from datasets.frame import Frame
+
+    f = synthetic_frame
+    small = Frame(index=0, timestamp=0.0, rgb=f.rgb[:235, :317], depth=f.depth[:235, :317],
+                  K=f.K)
+    pred = EmbeddedPredictor(method="trust3r").predict(small)
+    _check_niw(pred, (235, 317))
+
+
+def test_registry_entry_is_lazy_and_resolves():
+    from uncertainty.trust3r_predictor import PREDICTOR_NAMES
+
+    assert PREDICTORS["trust3r"] == PREDICTOR_NAMES["trust3r"]
+    with pytest.raises(Exception, match="unknown embedded method"):
+        make_predictor("trust3r", method="nope")
+
+
+def test_real_tum_frames_satisfy_niw_constraints(rpy_dir):
+    from datasets.tum import TumSequence
+
+    seq = TumSequence(rpy_dir, resize=(320, 240), max_frames=40, stride=20)
+    pred = EmbeddedPredictor(method="trust3r")
+    for frame in seq:
+        p = pred.predict(frame)
+        _check_niw(p, (240, 320))
+        z = p.points[..., 2]
+        has = frame.depth > 0
+        assert np.median(np.abs(z - frame.depth)[has]) < 0.05
