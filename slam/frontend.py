@@ -479,7 +479,7 @@ class Tracker:
                "overlap": overlap,
                "rmse": float(np.sqrt(np.mean(np.sum(r_in**2, axis=1))))}
         if keep_corr:
-            out["corr"] = Correspondences(p_j=p_in, q_i=y[idx][good] - r_in,
+            out["corr"] = Correspondences(p_j=p_in, q_i=y[idx] - r_in,
                                           sqrt_info=uweights.sqrt_information(W))
         return out
 

@@ -127,3 +127,23 @@ def test_uncertainty_aware_scheme_beats_uniform_with_injected_outliers(synthetic
 def test_unknown_scheme_lists_valid_names():
     with pytest.raises(UnknownNameError, match="valid:.*niw_epi.*uniform"):
         Tracker(FrontendConfig(scheme="no_such_scheme"))
+
+
+def test_points_rejected_by_the_scheme_leave_consistent_correspondences(synthetic_clean):
+    """Points whose weights are invalid (here non-finite NIW parameters) are dropped from the
+    system and from the correspondences handed to the backend, which stay aligned."""
+    a, b, T_gt = _pair_setup(synthetic_clean, 2)
+    sensor = make_predictor("sensor")
+    pa = _with_niw(sensor.predict(a), np.full((240, 320), 1e3))
+    kappa_b = np.full((240, 320), 1e3)
+    kappa_b[np.random.default_rng(0).random((240, 320)) < 0.2] = np.nan
+    pb = _with_niw(sensor.predict(b), kappa_b)
+    tracker = Tracker(FrontendConfig(scheme="niw_full", sparse="off"))
+    kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pa, a.K)
+    res = tracker.track(kf, pb, b.rgb, T_gt)
+    corr = res.corr
+    assert len(corr.p_j) == len(corr.q_i) == len(corr.sqrt_info) == res.n_inliers
+    # q_i are keyframe points: T_i_j p_j lands on them up to the alignment residual.
+    r = transform(res.T_i_j, corr.p_j) - corr.q_i
+    assert np.sqrt(np.mean(np.sum(r**2, axis=1))) < 0.02
+    assert pose_distance(T_gt, res.T_i_j)[0] < 5e-3
