@@ -52,8 +52,8 @@ class FrontendConfig:
     scheme_options: tuple[tuple[str, object], ...] = ()  # extra keyword options of the scheme
     # Iteration caps; a level stops early once the update is below ``convergence_eps``.
     levels: tuple[TrackingLevel, ...] = (
-        TrackingLevel(stride=8, max_dist=0.20, iterations=6),
-        TrackingLevel(stride=4, max_dist=0.08, iterations=4),
+        TrackingLevel(stride=8, max_dist=0.20, iterations=4),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=3),
         TrackingLevel(stride=4, max_dist=0.04, iterations=2),
     )
     max_normal_angle_deg: float = 60.0  # association gate on normal compatibility
