@@ -3,7 +3,8 @@
     python benchmarks/bench_tum.py SEQUENCE [--max-frames N] [--resolution 320x240]
                                    [--methods a,b,...] [--out DIR]
 
-Methods (run one after another, each in a fresh process so that its peak memory is its own):
+Methods (run one after another, each in a fresh process so that its peak memory is its own;
+the clock starts after imports and model loading, and includes reading the frames):
 
 - ``ours:<predictor>:<scheme>``: this project's pipeline (every scheme the predictor supports,
   for the ``sensor`` predictor and, when its checkpoints are present, ``trust3r``);
@@ -55,18 +56,21 @@ def _worker(method: str, sequence: str, max_frames, resolution, queue) -> None:
     """Run one method in this (fresh) process and put its trajectory and costs on ``queue``."""
     try:
         seq = _open(sequence, max_frames, resolution)
-        t0 = time.perf_counter()
+        # Imports and model loading happen before the clock starts, for every method alike.
         if method.startswith("ours:"):
             from slam.pipeline import PipelineConfig, run_slam, with_scheme
             from uncertainty.predictors import make_predictor
 
             _, predictor, scheme = method.split(":")
-            res = run_slam(seq, make_predictor(predictor), with_scheme(PipelineConfig(), scheme))
+            pred = make_predictor(predictor)
+            t0 = time.perf_counter()
+            res = run_slam(seq, pred, with_scheme(PipelineConfig(), scheme))
             t, T = res.timestamps, res.T_w_c
             extra = {"keyframes": res.keyframes, "loop_closures": res.loop_closures}
         else:
             from benchmarks.peers import run_peer
 
+            t0 = time.perf_counter()
             res = run_peer(method, seq)
             t, T = res.timestamps, res.T_w_c
             extra = {"failures": res.failures}
