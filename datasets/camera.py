@@ -229,3 +229,17 @@ def intrinsics_for_sequence(name: str) -> tuple[CameraIntrinsics, bool]:
         )
         return TUM_DEFAULT_INTRINSICS, False
     return FREIBURG_INTRINSICS[int(match.group(1))], True
+
+
+def unproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pinhole unprojection: (H, W) depth in metres -> (H, W, 3) float32 camera points.
+
+    Pixel (u, v) has its centre at integer coordinates (TUM/OpenCV convention).
+    Missing depth (0 or NaN) gives the point (0, 0, 0).
+    """
+    H, W = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = np.nan_to_num(depth.astype(np.float32), nan=0.0)
+    u = np.arange(W, dtype=np.float32)[None, :]
+    v = np.arange(H, dtype=np.float32)[:, None]
+    return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1).astype(np.float32)

@@ -23,6 +23,7 @@ from slam.errors import SlamError
 from slam.pipeline import PipelineConfig, RunResult, run_slam, with_scheme
 from uncertainty import weights as uweights
 from uncertainty.errors import UnknownNameError
+from uncertainty.prediction import POINT_FIELDS
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +48,7 @@ def scheme_fields(name: str) -> tuple[str, ...]:
 
 def compatible_schemes(prediction) -> list[str]:
     """Names of the schemes whose required fields ``prediction`` provides."""
-    present = {k for k in ("points", "conf", "kappa", "nu", "L", "cov", "var")
-               if getattr(prediction, k, None) is not None}
+    present = {k for k in POINT_FIELDS if getattr(prediction, k, None) is not None}
     out = []
     for name in uweights.SCHEMES:
         needed = set(scheme_fields(name))

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from datasets.camera import unproject  # noqa: F401  (camera geometry lives with the camera)
+
 
 def skew(w: np.ndarray) -> np.ndarray:
     """(*, 3) -> (*, 3, 3) cross-product matrices, ``skew(a) @ b == cross(a, b)``."""
@@ -111,20 +113,6 @@ def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(translation metres, rotation radians) between two poses."""
     D = se3_inv(T_a) @ T_b
     return float(np.linalg.norm(D[:3, 3])), float(np.linalg.norm(so3_log(D[:3, :3])))
-
-
-def unproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pinhole unprojection: (H, W) depth in metres -> (H, W, 3) float32 camera points.
-
-    Pixel (u, v) has its centre at integer coordinates (TUM/OpenCV convention).
-    Missing depth (0 or NaN) gives the point (0, 0, 0).
-    """
-    H, W = depth.shape
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    z = np.nan_to_num(depth.astype(np.float32), nan=0.0)
-    u = np.arange(W, dtype=np.float32)[None, :]
-    v = np.arange(H, dtype=np.float32)[:, None]
-    return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1).astype(np.float32)
 
 
 def orthonormalize(T: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
+from datasets.camera import unproject
 from datasets.frame import Frame
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.prediction import POINT_FIELDS, Prediction
@@ -73,23 +74,12 @@ class SensorPredictor:
         return _sensor_predict(self, frame)
 
 
-def _unproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H, W) depth (m) -> (H, W, 3) float32 points in the OpenCV camera frame."""
-    H, W = depth.shape
-    z = np.nan_to_num(depth.astype(np.float32), nan=0.0)
-    u = np.arange(W, dtype=np.float32)[None, :]
-    v = np.arange(H, dtype=np.float32)[:, None]
-    x = (u - np.float32(K[0, 2])) / np.float32(K[0, 0]) * z
-    y = (v - np.float32(K[1, 2])) / np.float32(K[1, 1]) * z
-    return np.stack([x, y, z], axis=-1)
-
-
 def _sensor_predict(self: SensorPredictor, frame: Frame) -> Prediction:
     from uncertainty.weights import sensor_covariance
 
     cfg = self.config
     depth = np.nan_to_num(np.asarray(frame.depth, dtype=np.float32), nan=0.0)
-    points = _unproject(depth, frame.K)
+    points = unproject(depth, frame.K)
     valid = (depth > cfg.min_depth) & (depth < cfg.max_depth)
     if cfg.edge_threshold > 0:
         jump = np.zeros_like(depth)

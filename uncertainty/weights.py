@@ -66,20 +66,12 @@ import numpy as np
 
 from uncertainty import niw
 from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.prediction import POINT_FIELDS
 
 logger = logging.getLogger(__name__)
 
 #: Trailing shape of every per-point field a scheme may read.
-FIELD_SHAPES: dict[str, tuple[int, ...]] = {
-    "points": (3,),
-    "valid": (),
-    "conf": (),
-    "kappa": (),
-    "nu": (),
-    "L": (3, 3),
-    "cov": (3, 3),
-    "var": (),
-}
+FIELD_SHAPES: dict[str, tuple[int, ...]] = {**POINT_FIELDS, "valid": ()}
 #: Modes of ``normalise_weights``.
 NORMALISE_MODES: tuple[str, ...] = ("mean", "max", "median")
 #: Default relative determinant guard of ``inv_sym3``: det > rel_tol (trace / 3)^3.
