@@ -52,8 +52,12 @@ class PipelineConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
     # information so loop edges are weighed against odometry sensibly.
+    # No second per-point robust kernel in the backend: the frontend's IRLS weights are
+    # already folded into each correspondence's sqrt_info, and re-robustifying them lets an
+    # odometry edge give way under loop-closure tension (end-point drift 0.34 m instead of
+    # 0.03 m in tests/slam/test_pipeline.py's there-and-back sequence).
     backend: BackendConfig = field(default_factory=lambda: BackendConfig(
-        info_scale=0.01, lm_relative_error_tol=1e-6, lm_max_iterations=30))
+        info_scale=0.01, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
     loops: LoopConfig = field(default_factory=LoopConfig)
     lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
     lost_sigma_trans: float = 0.05  # metres
