@@ -105,7 +105,7 @@ class SyntheticConfig:
     sensor_noise: bool = True
     png_compression: int = 1
     write_threads: int = 1
-    parallel_depth: bool = False
+    parallel_depth: bool = True
     scene: SceneConfig = field(default_factory=SceneConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     sensor: KinectConfig = field(default_factory=KinectConfig)
