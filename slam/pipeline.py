@@ -196,6 +196,10 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         progress: called after each frame with (frame count, tracking result or None).
     """
     config = config or PipelineConfig()
+    if config.stamp not in ("depth", "rgb"):
+        from slam.errors import SlamError
+
+        raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
     tracker = Tracker(config.frontend)
     graph = PoseGraph(config.backend)
     writer = _Writer(trajectory_path)
@@ -214,10 +218,6 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     velocity = np.eye(4)  # last inter-frame motion, T_prev_cur
     lost = False
     t_start = time.perf_counter()
-    if config.stamp not in ("depth", "rgb"):
-        from slam.errors import SlamError
-
-        raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
 
     def stamp_of(frame):
         if config.stamp == "depth" and frame.depth_timestamp is not None:
