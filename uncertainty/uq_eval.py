@@ -20,7 +20,10 @@ All methods share the same validity mask: ground truth present (``gt_depth`` > 0
 the backbone point finite.
 
 CLI: ``python -m uncertainty.uq_eval --out benchmarks/uq`` writes results.json and
-risk_coverage.png there.
+risk_coverage.png there. ``--real`` scores the same metrics on the real TUM fr1_rpy subset
+against pseudo ground truth (``datasets.pseudo_gt``: the sensor depth of every frame fused
+with the ground-truth poses, rendered back into every 5th frame) and writes
+results_real.json; there the ground truth is valid only where the fused surface is hit.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +55,58 @@ from uncertainty.trust3r_predictor import (
 )
 
 logger = logging.getLogger(__name__)
+
+
+DEFAULT_REAL_DIR = "../shared/data/tum/rgbd_dataset_freiburg1_rpy_first200"
+
+
+@dataclass(frozen=True)
+class RealDataConfig:
+    """How the real frames and their pseudo ground truth are made (``load_real_frames``).
+
+    Attributes:
+        size: (width, height) pixels the frames are undistorted and resized to.
+        eval_stride: score every ``eval_stride``-th frame.
+        max_frames: frames read (and all fused), None for all.
+        voxel: m, TSDF voxel edge.
+        sdf_trunc: m, TSDF truncation.
+        depth_trunc: m, sensor depth beyond this is not fused.
+    """
+
+    size: tuple[int, int] = (320, 240)
+    eval_stride: int = 5
+    max_frames: int | None = None
+    voxel: float = 0.01
+    sdf_trunc: float = 0.04
+    depth_trunc: float = 3.0
+
+
+def load_real_frames(path: str | Path, config: RealDataConfig = RealDataConfig()) -> FrameSet:
+    """Real TUM frames with pseudo-ground-truth depth, as a ``FrameSet``.
+
+    All frames' sensor depth is fused at the ground-truth pose of its depth time stamp;
+    the fused surface is ray-cast into every ``eval_stride``-th frame. ``gt_depth`` is that
+    rendering (m, 0 where the surface was not hit), ``material`` is None.
+    """
+    from datasets import pseudo_gt
+    from datasets.tum import TumSequence
+
+    seq = TumSequence(path, undistort=True, resize=config.size, max_frames=config.max_frames)
+    frames = list(seq)
+    T_w_c = pseudo_gt.poses_at_depth_time(seq)
+    mesh = pseudo_gt.fuse_tsdf(frames, voxel=config.voxel, sdf_trunc=config.sdf_trunc,
+                               depth_trunc=config.depth_trunc, T_w_c=T_w_c)
+    scene = pseudo_gt.make_scene(mesh)
+    keep = [k for k in range(0, len(frames), config.eval_stride) if T_w_c[k] is not None]
+    if not keep:
+        raise Trust3RError(f"{path}: no frame with a ground-truth pose to evaluate")
+    w, h = config.size
+    gt = [pseudo_gt.render_depth(scene, frames[k].K, T_w_c[k], w, h) for k in keep]
+    return FrameSet(
+        rgb=np.stack([frames[k].rgb for k in keep]),
+        depth=np.stack([frames[k].depth.astype(np.float32) for k in keep]),
+        gt_depth=np.stack(gt), K=np.stack([frames[k].K.astype(np.float32) for k in keep]),
+        material=None, names=tuple(f"{seq.name}/{k}" for k in keep))
 
 
 @dataclass(frozen=True)
@@ -245,6 +300,12 @@ def _parse_args(argv):
     p.add_argument("--max-frames", type=int, default=None, help="frames per test sequence")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--latency-repeats", type=int, default=UQEvalConfig.latency_repeats)
+    p.add_argument("--real", action="store_true",
+                   help="evaluate on the real TUM fr1_rpy subset against TSDF pseudo ground "
+                        "truth; writes results_real.json (no plot, no latency)")
+    p.add_argument("--real-dir", default=DEFAULT_REAL_DIR, help="real TUM sequence folder")
+    p.add_argument("--real-stride", type=int, default=RealDataConfig.eval_stride,
+                   help="score every n-th real frame (all are fused)")
     return p.parse_args(argv)
 
 
@@ -261,20 +322,40 @@ def main(argv: list[str] | None = None) -> int:
         for m in methods:
             if m not in METHODS:
                 raise Trust3RError(f"unknown method {m!r}; valid: {', '.join(METHODS)}")
-        folders = ensure_synthetic_data(args.data_dir, TEST_DATA)
-        frames = load_synthetic_frames(folders, max_frames=args.max_frames)
-        config = UQEvalConfig(methods=methods, latency_repeats=args.latency_repeats)
+        if args.real:
+            real_config = RealDataConfig(eval_stride=args.real_stride,
+                                         max_frames=args.max_frames)
+            frames = load_real_frames(args.real_dir, real_config)
+        else:
+            folders = ensure_synthetic_data(args.data_dir, TEST_DATA)
+            frames = load_synthetic_frames(folders, max_frames=args.max_frames)
+        config = UQEvalConfig(methods=methods,
+                              latency_repeats=0 if args.real else args.latency_repeats)
         with tqdm(total=len(frames), desc="uq_eval", unit="frame") as bar:
             result = evaluate(frames, checkpoint_dir=args.checkpoints, config=config,
                               progress=bar.update)
     except Trust3RError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    result["data"] = {"seeds": list(TEST_DATA.seeds), "frames_per_seq": TEST_DATA.frames,
-                      "fps": TEST_DATA.fps, "n_frames": len(frames)}
     result["readouts"] = {m: list(READOUTS[m]) for m in methods}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.real:
+        gt_valid = frames.gt_depth > 0
+        result["data"] = {
+            "sequence": str(args.real_dir), "frames": list(frames.names),
+            "n_frames": len(frames), "pseudo_gt": asdict(real_config),
+            "pseudo_gt_valid_fraction": float(gt_valid.mean()),
+            "sensor_valid_fraction": float((frames.depth > 0).mean()),
+            "median_abs_sensor_minus_pseudo_gt_m": float(np.median(np.abs(
+                frames.depth - frames.gt_depth)[gt_valid & (frames.depth > 0)])),
+        }
+        (out / "results_real.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(markdown_table(result))
+        print(json.dumps(result["data"], indent=2))
+        return 0
+    result["data"] = {"seeds": list(TEST_DATA.seeds), "frames_per_seq": TEST_DATA.frames,
+                      "fps": TEST_DATA.fps, "n_frames": len(frames)}
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     default_rows = [f"{m}/{READOUTS[m][0]}" for m in methods]
     plot_risk_coverage(result["curves"], default_rows, out / "risk_coverage.png")
