@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent
@@ -148,7 +147,7 @@ def _run(args) -> int:
 
             return _Cb()
 
-    results = run_comparison(sequence, predictor, schemes, out, config=replace(config),
+    results = run_comparison(sequence, predictor, schemes, out, config=config,
                              progress_factory=factory, sequence_name=sequence.name)
     print((out / "results.md").read_text())
     print(f"written: {out}/<scheme>/trajectory.txt, {out}/results.json, {out}/results.md"

@@ -56,8 +56,7 @@ def accuracy(data: Path, schemes: list[str], resolution=(320, 240), peers: bool 
             from benchmarks.peers import run_peer
 
             for name in ("o3d_rgbd_hybrid", "o3d_rgbd_hybrid_kf"):
-                seq_full = TumSequence(data / RPY, resize=resolution, undistort=True)
-                r = run_peer(name, seq_full)
+                r = run_peer(name, seq)  # TumSequence re-iterates lazily
                 pm = evaluate(r.timestamps, r.T_w_c, gt_t, gt_T)
                 out[name] = {"ate_rmse": pm.ate_rmse, "rpe_trans_rmse": pm.rpe_trans_rmse,
                              "rpe_rot_rmse": pm.rpe_rot_rmse, "fps": r.fps}

@@ -38,27 +38,24 @@ class SchemeRun:
     metrics: dict
 
 
-def scheme_fields(name: str) -> tuple[str, ...]:
-    """Per-point prediction fields the weighting scheme ``name`` needs."""
+def scheme_fields(name: str) -> tuple:
+    """Per-point prediction fields the weighting scheme ``name`` needs.
+
+    An entry that is a tuple means "one of these" (``uncertainty.weights.Scheme.fields``).
+    """
     if name not in uweights.SCHEMES:
         raise UnknownNameError("weighting scheme", name, uweights.SCHEMES)
-    scheme = uweights.SCHEMES[name]
-    return tuple(getattr(scheme, "fields", getattr(scheme, "requires", ())))
+    return tuple(uweights.SCHEMES[name].fields)
 
 
 def compatible_schemes(prediction) -> list[str]:
     """Names of the schemes whose required fields ``prediction`` provides."""
     present = {k for k in POINT_FIELDS if getattr(prediction, k, None) is not None}
-    out = []
-    for name in uweights.SCHEMES:
-        needed = set(scheme_fields(name))
-        if name == "hetero":
-            ok = "var" in present or "cov" in present
-        else:
-            ok = needed <= present
-        if ok:
-            out.append(name)
-    return out
+
+    def provided(entry) -> bool:
+        return any(a in present for a in (entry if isinstance(entry, tuple) else (entry,)))
+
+    return [name for name in uweights.SCHEMES if all(map(provided, scheme_fields(name)))]
 
 
 def check_schemes(schemes: Sequence[str], prediction) -> None:
