@@ -27,8 +27,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("sequence", nargs="?", help="TUM sequence folder (default: synthetic)")
-    p.add_argument("--predictor", default="sensor",
-                   help="prediction source (sensor, npz, or a registered learned predictor)")
+    p.add_argument("--predictor", default="trust3r",
+                   help="prediction source: trust3r (the embedded Trust3R predictor, default), "
+                        "sensor (measured depth + Kinect noise model), npz, or another "
+                        "registered predictor")
     p.add_argument("--npz-dir", help="folder of per-frame .npz predictions (--predictor npz)")
     p.add_argument("--schemes", help="comma-separated weighting schemes "
                                      "(default: every scheme the predictor supports)")

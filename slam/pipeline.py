@@ -66,7 +66,7 @@ class PipelineConfig:
     # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
     # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
     stamp: str = "depth"
-    prefetch: int = 2  # frames read ahead in a background thread (0: read in the loop)
+    prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
     marginals: bool = False  # compute every keyframe's 6x6 marginal covariance at the end
 
 
@@ -236,11 +236,20 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         graph.add_keyframe(kf_id, T_w_c)
         return new
 
-    source = prefetch(frames, config.prefetch) if config.prefetch > 0 else iter(frames)
-    try:
-        for frame in source:
-            t0 = time.perf_counter()
+    def predicted(frames):
+        # Prediction runs with the read-ahead, so a learned predictor (torch releases the
+        # GIL) works on the next frames while this thread tracks.
+        for frame in frames:
+            t = time.perf_counter()
             pred = predictor.predict(frame)
+            yield frame, pred, time.perf_counter() - t
+
+    source = (prefetch(predicted(frames), config.prefetch) if config.prefetch > 0
+              else predicted(frames))
+    try:
+        for frame, pred, predict_seconds in source:
+            # Per-frame time: this frame's prediction plus its tracking and backend work.
+            t0 = time.perf_counter() - predict_seconds
             n_valid = int(pred.valid.sum())
             result = None
             if kf is None:

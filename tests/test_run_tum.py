@@ -39,8 +39,8 @@ def _check_outputs(out: Path, schemes, n_frames, ate_bound):
 
 def test_run_tum_on_a_tiny_synthetic_sequence(synthetic_small, tmp_path):
     out = tmp_path / "out"
-    proc = _run(synthetic_small, "--schemes", "uniform,sensor", "--out", out,
-                "--max-frames", 25, "--resolution", "320x240")
+    proc = _run(synthetic_small, "--predictor", "sensor", "--schemes", "uniform,sensor",
+                "--out", out, "--max-frames", 25, "--resolution", "320x240")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "ATE" in proc.stdout and "uniform" in proc.stdout  # the table is printed
     _check_outputs(out, ["uniform", "sensor"], 25, ate_bound=0.05)
@@ -48,14 +48,25 @@ def test_run_tum_on_a_tiny_synthetic_sequence(synthetic_small, tmp_path):
 
 def test_run_tum_on_a_few_real_frames(rpy_dir, tmp_path):
     out = tmp_path / "real"
-    proc = _run(rpy_dir, "--schemes", "sensor", "--out", out, "--max-frames", 30)
+    proc = _run(rpy_dir, "--predictor", "sensor", "--schemes", "sensor", "--out", out,
+                "--max-frames", 30)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _check_outputs(out, ["sensor"], 30, ate_bound=0.05)
 
 
+def test_run_tum_default_predictor_is_trust3r_with_its_niw_schemes(rpy_dir, tmp_path):
+    out = tmp_path / "real_trust3r"
+    proc = _run(rpy_dir, "--schemes", "conf,niw_epi", "--out", out, "--max-frames", 20)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "predictor trust3r" in proc.stderr
+    _check_outputs(out, ["conf", "niw_epi"], 20, ate_bound=0.08)
+    assert json.loads((out / "results.json").read_text())["predictor"] == "trust3r"
+
+
 def test_run_tum_default_generates_and_caches_the_synthetic_sequence(tmp_path):
     out, cache = tmp_path / "out", tmp_path / "cache"
-    args = ("--cache", cache, "--synthetic-frames", 12, "--out", out, "--schemes", "sensor")
+    args = ("--cache", cache, "--synthetic-frames", 12, "--out", out, "--predictor", "sensor",
+            "--schemes", "sensor")
     proc = _run(*args)
     assert proc.returncode == 0, proc.stderr[-3000:]
     folders = list(cache.iterdir())
@@ -73,7 +84,7 @@ def test_run_tum_default_generates_and_caches_the_synthetic_sequence(tmp_path):
     [
         (("--schemes", "uniform,bogus"), "unknown weighting scheme 'bogus'; valid: "),
         (("--predictor", "bogus"), "unknown predictor 'bogus'; valid: npz, sensor"),
-        (("--schemes", "niw_epi"), "scheme 'niw_epi' needs fields"),
+        (("--predictor", "sensor", "--schemes", "niw_epi"), "scheme 'niw_epi' needs fields"),
         (("--resolution", "320by240"), "--resolution: expected WxH"),
     ],
 )

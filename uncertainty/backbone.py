@@ -7,7 +7,10 @@
 - a DUSt3R-style confidence ``conf = 1 + exp(x)`` (TRUST3R.md section 1), trained with
   ``c ||X0 - x_gt|| - alpha log c``, alpha = 0.2 (``uncertainty.losses.dust3r_conf_loss``),
 - encoder and decoder feature maps at 1/8 resolution, the analogue of MASt3R's encoder and
-  decoder tokens [H, H'] that the Trust3R heads read (``BackboneOutput.features``).
+  decoder tokens [H, H'] that the Trust3R heads read (``BackboneOutput.features``), and the
+  decoder's last, full-resolution feature map (``BackboneOutput.fine``, the map the depth
+  residual and the confidence are read from; the analogue of a DPT head's last fusion
+  stage), which the heads read too.
 
 Architecture (channels at each stride, ``BackboneConfig``): a strided conv encoder
 (/2, /4, /8) with residual blocks, a dilated residual decoder at /8 (context for large holes),
@@ -81,6 +84,11 @@ class BackboneConfig:
         """C of the concatenated [H, H'] features the heads read."""
         return 2 * self.c8
 
+    @property
+    def fine_channels(self) -> int:
+        """C of the full-resolution decoder features (``BackboneOutput.fine``)."""
+        return self.c1
+
 
 @dataclass(frozen=True, eq=False)
 class BackboneOutput:
@@ -92,6 +100,8 @@ class BackboneOutput:
         conf_logit: (B, H, W) raw confidence x; conf = 1 + exp(x).
         enc: (B, c8, H/8, W/8) encoder features (MASt3R's H).
         dec: (B, c8, H/8, W/8) decoder features (MASt3R's H').
+        fine: (B, c1, H, W) full-resolution decoder features (after GELU), the input of the
+            backbone's own 1x1 depth/confidence projection.
     """
 
     points: Tensor
@@ -99,6 +109,7 @@ class BackboneOutput:
     conf_logit: Tensor
     enc: Tensor
     dec: Tensor
+    fine: Tensor
 
     @property
     def conf(self) -> Tensor:
@@ -220,7 +231,7 @@ class RGBDBackbone(nn.Module):
     def forward(self, rgb: Tensor, depth: Tensor, K: Tensor) -> BackboneOutput:
         """rgb (B, 3, H, W) in [0, 1], depth (B, H, W) m (0 = missing), K (B, 3, 3).
 
-        Returns ``BackboneOutput`` at (H, W), features at (H/8, W/8).
+        Returns ``BackboneOutput`` at (H, W), token features at (H/8, W/8).
         """
         s = self.config.stride
         if rgb.ndim != 4 or rgb.shape[1] != 3 or depth.shape != (rgb.shape[0], *rgb.shape[2:]):
@@ -243,13 +254,14 @@ class RGBDBackbone(nn.Module):
         y = F.interpolate(y, size=f2.shape[-2:], mode="bilinear", align_corners=False)
         y = F.gelu(self.up2(torch.cat([y, f2], dim=1)))
         y = F.interpolate(y, size=(H, W), mode="bilinear", align_corners=False)
-        y = self.out(F.gelu(self.up1(torch.cat([y, x], dim=1))))
+        fine = F.gelu(self.up1(torch.cat([y, x], dim=1)))
+        y = self.out(fine)
         c = self.config
         residual = c.max_residual * torch.tanh(y[:, 0] / c.max_residual)
         z = (prior * torch.exp(residual.float())).clamp(c.min_depth, c.max_depth)
         points = unproject_depth(z, K.to(z.dtype))
         return BackboneOutput(points=points, depth=z, conf_logit=y[:, 1].float(), enc=enc,
-                              dec=dec)
+                              dec=dec, fine=fine)
 
 
 def rgb_to_tensor(rgb_u8) -> Tensor:

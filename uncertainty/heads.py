@@ -7,6 +7,13 @@ initialised to zero (as in the authors' public code), then token-to-pixel upsamp
 (pixel shuffle, DPT-style, or bilinear). If the requested (H, W) is not a multiple of the
 token grid, a final bilinear resize fixes the size.
 
+With ``HeadConfig.fine_channels`` > 0 a head also reads the backbone's full-resolution
+decoder features ``fine`` (B, c, H, W), like the last fusion stage of a DPT head: a
+per-pixel MLP (1x1, GELU, zero-initialised 1x1) on the standardised ``fine`` adds its raw
+output to the token path's upsampled one. The embedded backbone's own confidence is a 1x1 of those
+same features, so a head without them cannot see pixel-sharp cues (sensor holes, depth
+edges) that the confidence sees.
+
 Layouts: features and conv internals are channels-first (B, C, h, w); every per-pixel
 output is channels-last like ``Prediction`` (points (B, H, W, 3), L (B, H, W, 3, 3),
 scalars (B, H, W)). The backbone pointmap ``X0`` is (B, H, W, 3) metres in the reference
@@ -44,7 +51,7 @@ logger = logging.getLogger(__name__)
 class UpsampleMode(str, Enum):
     """Token-to-pixel upsampling of a head's output projection."""
 
-    PIXEL_SHUFFLE = "pixel_shuffle"  # 1x1 conv to out * f^2 channels, then nn.PixelShuffle(f)
+    PIXEL_SHUFFLE = "pixel_shuffle"  # 1x1 conv to out * f^2 channels, then a pixel shuffle by f
     BILINEAR = "bilinear"  # 1x1 conv to out channels, then bilinear interpolation by f
 
 
@@ -62,6 +69,9 @@ class HeadConfig:
         upsample: output pixels per feature cell along each axis (the patch size).
         upsample_mode: "pixel_shuffle" (DPT-style) or "bilinear".
         dropout: ``nn.Dropout2d`` probability after every hidden block (MC dropout), [0, 1).
+        fine_channels: C of the full-resolution backbone features the head fuses; 0 reads
+            the tokens only.
+        fine_hidden: channels per pixel of the full-resolution fusion (with fine_channels).
     """
 
     in_channels: int
@@ -70,12 +80,18 @@ class HeadConfig:
     upsample: int = 16
     upsample_mode: str = UpsampleMode.PIXEL_SHUFFLE.value
     dropout: float = 0.0
+    fine_channels: int = 0
+    fine_hidden: int = 8
 
     def __post_init__(self):
-        for name in ("in_channels", "hidden", "num_layers", "upsample"):
+        for name in ("in_channels", "hidden", "num_layers", "upsample", "fine_hidden"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise UncertaintyError(f"HeadConfig.{name}: must be an int >= 1, got {value!r}")
+        if not isinstance(self.fine_channels, int) or self.fine_channels < 0:
+            raise UncertaintyError(
+                f"HeadConfig.fine_channels: must be an int >= 0, got {self.fine_channels!r}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise UncertaintyError(f"HeadConfig.dropout: must be in [0, 1), got {self.dropout}")
         if self.upsample_mode not in UPSAMPLE_MODES:
@@ -101,7 +117,8 @@ class ConvHead(nn.Module):
     """Conv stack at feature resolution, zero-initialised 1x1 projection, upsampling.
 
     Maps (B, in_channels, h, w) to (B, out_channels, H, W), H = upsample h, W = upsample w
-    unless ``out_hw`` asks for another size. At initialisation the output is exactly 0.
+    unless ``out_hw`` asks for another size; with ``fine_channels`` the size is that of
+    ``fine``. At initialisation the output is exactly 0.
     """
 
     def __init__(self, config: HeadConfig, out_channels: int):
@@ -119,24 +136,91 @@ class ConvHead(nn.Module):
             channels = config.hidden
         self.trunk = nn.Sequential(*blocks)
         f = config.upsample
-        shuffle = config.upsample_mode == UpsampleMode.PIXEL_SHUFFLE.value
-        self.output = nn.Conv2d(config.hidden, out_channels * (f * f if shuffle else 1), 1)
-        self.shuffle = nn.PixelShuffle(f) if shuffle else None
+        self.shuffle = config.upsample_mode == UpsampleMode.PIXEL_SHUFFLE.value
+        scale = f * f if self.shuffle else 1
+        self.output = nn.Conv2d(config.hidden, out_channels * scale, 1)
         nn.init.zeros_(self.output.weight)
         nn.init.zeros_(self.output.bias)
+        if config.fine_channels:
+            # Per-pixel MLP on the standardised fine features, added to the token path's
+            # raw output; its last layer starts at zero too.
+            self.fine_in = nn.Conv2d(config.fine_channels, config.fine_hidden, 1)
+            self.fine_out = nn.Conv2d(config.fine_hidden, out_channels, 1)
+            nn.init.zeros_(self.fine_out.weight)
+            nn.init.zeros_(self.fine_out.bias)
+            # Fixed per-channel standardisation of the fine features (set from training
+            # data by ``set_fine_statistics``; the backbone's GELU outputs reach ~60).
+            shape = (1, config.fine_channels, 1, 1)
+            self.register_buffer("fine_mean", torch.zeros(shape))
+            self.register_buffer("fine_scale", torch.ones(shape))
+        else:
+            self.fine_in = self.fine_out = None
 
-    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None) -> Tensor:
-        """(B, C, h, w) -> (B, out_channels, H, W); ``out_hw`` defaults to (f h, f w)."""
-        _check_features(features, self.config)
-        y = self.output(self.trunk(features))
+    def _upsample(self, y: Tensor, out_hw: tuple[int, int] | None) -> Tensor:
         f = self.config.upsample
-        if self.shuffle is not None:
-            y = self.shuffle(y)
+        if self.shuffle:
+            y = pixel_shuffle(y, f)
         elif f > 1:
             y = F.interpolate(y, scale_factor=f, mode="bilinear", align_corners=False)
         if out_hw is not None and tuple(y.shape[-2:]) != tuple(out_hw):
             y = F.interpolate(y, size=tuple(out_hw), mode="bilinear", align_corners=False)
         return y
+
+    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None,
+                fine: Tensor | None = None) -> Tensor:
+        """(B, C, h, w) [+ fine (B, c, H, W)] -> (B, out_channels, H, W).
+
+        ``out_hw`` defaults to (f h, f w), or to the size of ``fine`` when the head fuses it.
+        A head without ``fine_channels`` ignores ``fine``, so callers can always pass it.
+        """
+        _check_features(features, self.config)
+        if self.fine_in is None:
+            return self._upsample(self.output(self.trunk(features)), out_hw)
+        _check_fine(fine, features, self.config, out_hw)
+        y = self._upsample(self.output(self.trunk(features)), tuple(fine.shape[-2:]))
+        fine = (fine - self.fine_mean) * self.fine_scale
+        return y + self.fine_out(F.gelu(self.fine_in(fine)))
+
+    @torch.no_grad()
+    def set_fine_statistics(self, fine: Tensor) -> None:
+        """Standardise the fine features per channel with the mean and std of ``fine``
+        (N, c, H, W), e.g. the training set's; no-op for a token-only head."""
+        if self.fine_in is None:
+            return
+        mean = fine.mean(dim=(0, 2, 3), keepdim=True)
+        std = fine.std(dim=(0, 2, 3), keepdim=True)
+        self.fine_mean.copy_(mean)
+        self.fine_scale.copy_(1.0 / std.clamp_min(1e-6))
+
+
+def pixel_shuffle(y: Tensor, f: int) -> Tensor:
+    """(B, C f^2, h, w) -> (B, C, f h, f w), the same map as ``nn.PixelShuffle(f)``.
+
+    Written as one view/permute/reshape: on one CPU thread this is about 3x faster than
+    ``F.pixel_shuffle`` for the heads' (1, 8 x 64, 30, 40) maps.
+    """
+    B, C, h, w = y.shape
+    c = C // (f * f)
+    return y.view(B, c, f, f, h, w).permute(0, 1, 4, 2, 5, 3).reshape(B, c, h * f, w * f)
+
+
+def _check_fine(fine: Tensor | None, features: Tensor, config: HeadConfig,
+                out_hw: tuple[int, int] | None) -> None:
+    if fine is None:
+        raise UncertaintyError(
+            f"head: configured with fine_channels={config.fine_channels} but called without "
+            f"the backbone's full-resolution features (fine=None)"
+        )
+    if fine.ndim != 4 or fine.shape[:2] != (features.shape[0], config.fine_channels):
+        raise UncertaintyError(
+            f"head fine features: expected (B={features.shape[0]}, {config.fine_channels}, H, "
+            f"W), got {tuple(fine.shape)}"
+        )
+    if out_hw is not None and tuple(fine.shape[-2:]) != tuple(out_hw):
+        raise UncertaintyError(
+            f"head: fine features are {tuple(fine.shape[-2:])} but the output size asked is "
+            f"{tuple(out_hw)}"
+        )
 
 
 class SeparableSmoothing(nn.Module):
@@ -151,9 +235,10 @@ class SeparableSmoothing(nn.Module):
 
     def __init__(self, channels: int, extra_pointwise: bool = False):
         super().__init__()
-        self.depthwise = nn.Conv2d(
-            channels, channels, 3, padding=1, groups=channels, padding_mode="replicate"
-        )
+        # Replicate padding is applied in forward (F.pad), then the depthwise conv runs
+        # unpadded on a channels-last copy: the same numbers as padding_mode="replicate",
+        # which on one CPU thread takes 1-8 ms at 320x240 instead of about 0.3 ms.
+        self.depthwise = nn.Conv2d(channels, channels, 3, groups=channels)
         self.pointwise = nn.Conv2d(channels, channels, 1)
         self.extra = nn.Conv2d(channels, channels, 1) if extra_pointwise else None
         self.reset_to_identity()
@@ -171,7 +256,9 @@ class SeparableSmoothing(nn.Module):
                 conv.bias.zero_()
 
     def forward(self, x: Tensor) -> Tensor:
-        y = self.pointwise(self.depthwise(x))
+        x = F.pad(x, (1, 1, 1, 1), mode="replicate").contiguous(memory_format=torch.channels_last)
+        # Back to channels-first for the 1x1s (slow on channels-last input on CPU).
+        y = self.pointwise(self.depthwise(x).contiguous())
         return self.extra(y) if self.extra is not None else y
 
 
@@ -189,9 +276,10 @@ class NIWHead(nn.Module):
         self.config = config
         self.head = ConvHead(config, len(NIW_RAW_CHANNELS))
 
-    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None) -> NIWParams:
-        """features (B, C, h, w) -> NIWParams: kappa (B, H, W), nu (B, H, W), L (B, H, W, 3, 3)."""
-        raw = self.head(features, out_hw).permute(0, 2, 3, 1)
+    def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None,
+                fine: Tensor | None = None) -> NIWParams:
+        """features (B, C, h, w) [+ fine] -> NIWParams: kappa, nu (B, H, W), L (B, H, W, 3, 3)."""
+        raw = self.head(features, out_hw, fine).permute(0, 2, 3, 1)
         return niw_params_from_raw(raw)
 
 
@@ -207,10 +295,10 @@ class NIGHead(nn.Module):
         self.config = config
         self.head = ConvHead(config, 3 * len(NIG_RAW_CHANNELS))
 
-    def forward(self, features: Tensor, X0: Tensor) -> NIGParams:
-        """features (B, C, h, w), X0 (B, H, W, 3) m -> NIGParams, each (B, H, W, 3)."""
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None) -> NIGParams:
+        """features (B, C, h, w), X0 (B, H, W, 3) m [+ fine] -> NIGParams, each (B, H, W, 3)."""
         _check_points(X0, features)
-        raw = self.head(features, tuple(X0.shape[1:3])).permute(0, 2, 3, 1)
+        raw = self.head(features, tuple(X0.shape[1:3]), fine).permute(0, 2, 3, 1)
         p = nig_params_from_raw(raw.unflatten(-1, (3, len(NIG_RAW_CHANNELS))))
         return NIGParams(gamma=X0 + p.gamma, v=p.v, alpha=p.alpha, beta=p.beta)
 
@@ -241,10 +329,11 @@ class HeteroHead(nn.Module):
         self.per_axis = per_axis
         self.head = ConvHead(config, 3 if per_axis else 1)
 
-    def forward(self, features: Tensor, X0: Tensor) -> GaussianOutput:
-        """features (B, C, h, w), X0 (B, H, W, 3) m -> GaussianOutput(mean=X0, var)."""
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
+                ) -> GaussianOutput:
+        """features (B, C, h, w), X0 (B, H, W, 3) m [+ fine] -> GaussianOutput(mean=X0, var)."""
         _check_points(X0, features)
-        raw = self.head(features, tuple(X0.shape[1:3])).permute(0, 2, 3, 1)
+        raw = self.head(features, tuple(X0.shape[1:3]), fine).permute(0, 2, 3, 1)
         var = var_from_raw(raw if self.per_axis else raw[..., 0])
         return GaussianOutput(mean=X0, var=var)
 
@@ -285,13 +374,14 @@ class GatedResidualHead(nn.Module):
     Delta and g come from one light head with a zero-initialised projection (Delta = 0 and
     g = 0, the public code's zero-initialised gate), so the first forward returns X0
     exactly; the smoothing after upsampling is identity-initialised and touches only Delta
-    and g.
+    and g. ``own_head=False`` keeps only the smoothing and the gate (``refine``), for a
+    Trust3R head whose shared trunk predicts [Delta, g].
     """
 
-    def __init__(self, config: GatedResidualConfig):
+    def __init__(self, config: GatedResidualConfig, own_head: bool = True):
         super().__init__()
         self.config = config
-        self.head = ConvHead(config.head, 4)
+        self.head = ConvHead(config.head, 4) if own_head else None
         self.smooth_delta = (
             SeparableSmoothing(3, config.extra_pointwise) if config.smoothing else None
         )
@@ -299,10 +389,21 @@ class GatedResidualHead(nn.Module):
             SeparableSmoothing(1, config.extra_pointwise) if config.smoothing else None
         )
 
-    def forward(self, features: Tensor, X0: Tensor) -> MeanRefinement:
-        """features (B, C, h, w), X0 (B, H, W, 3) metres -> MeanRefinement at (H, W)."""
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
+                ) -> MeanRefinement:
+        """features (B, C, h, w), X0 (B, H, W, 3) metres [+ fine] -> MeanRefinement at (H, W)."""
         _check_points(X0, features)
-        y = self.head(features, tuple(X0.shape[1:3]))
+        if self.head is None:
+            raise UncertaintyError("GatedResidualHead(own_head=False): call refine(y, X0)")
+        return self.refine(self.head(features, tuple(X0.shape[1:3]), fine), X0)
+
+    def refine(self, y: Tensor, X0: Tensor) -> MeanRefinement:
+        """Raw [Delta (3), g (1)] (B, 4, H, W) upsampled to pixels, X0 (B, H, W, 3) -> m."""
+        if y.ndim != 4 or y.shape[1] != 4 or tuple(y.shape[-2:]) != tuple(X0.shape[1:3]):
+            raise UncertaintyError(
+                f"GatedResidualHead.refine: expected raw (B, 4, {X0.shape[1]}, {X0.shape[2]}), "
+                f"got {tuple(y.shape)}"
+            )
         delta, g = y[:, :3], y[:, 3:]
         if self.smooth_delta is not None:
             delta, g = self.smooth_delta(delta), self.smooth_gate(g)
@@ -354,19 +455,23 @@ def gate_tv(gate: Tensor, valid: Tensor | None = None) -> Tensor:
 
 @dataclass(frozen=True)
 class Trust3RConfig:
-    """The Trust3R head pair: gated residual mean + NIW head, each with its own weights.
+    """The Trust3R head pair: gated residual mean + NIW head.
 
     Attributes:
-        head: shape of both light heads.
+        head: shape of the light head(s).
         gated_residual: False is the ablation m = X0 (no mean head, gate None).
         smoothing: identity-initialised separable smoothing on the mean path.
         extra_pointwise: the optional extra 1x1 of that smoothing.
+        shared_trunk: one light head predicts the 8 NIW channels and [Delta, g] together
+            (one conv stack and one full-resolution fusion instead of two); False gives each
+            its own weights. The smoothing still touches only the mean path.
     """
 
     head: HeadConfig
     gated_residual: bool = True
     smoothing: bool = True
     extra_pointwise: bool = False
+    shared_trunk: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -393,22 +498,34 @@ class Trust3RHead(nn.Module):
     def __init__(self, config: Trust3RConfig):
         super().__init__()
         self.config = config
-        self.niw = NIWHead(config.head)
-        self.mean = (
-            GatedResidualHead(
-                GatedResidualConfig(config.head, config.smoothing, config.extra_pointwise)
+        mean_config = GatedResidualConfig(config.head, config.smoothing, config.extra_pointwise)
+        if config.shared_trunk:
+            n_mean = 4 if config.gated_residual else 0
+            self.joint = ConvHead(config.head, len(NIW_RAW_CHANNELS) + n_mean)
+            self.niw = None
+            self.mean = (
+                GatedResidualHead(mean_config, own_head=False) if config.gated_residual else None
             )
-            if config.gated_residual
-            else None
-        )
+        else:
+            self.joint = None
+            self.niw = NIWHead(config.head)
+            self.mean = GatedResidualHead(mean_config) if config.gated_residual else None
 
-    def forward(self, features: Tensor, X0: Tensor) -> Trust3ROutput:
-        """features (B, C, h, w), X0 (B, H, W, 3) metres -> Trust3ROutput at (H, W)."""
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
+                ) -> Trust3ROutput:
+        """features (B, C, h, w), X0 (B, H, W, 3) metres [+ fine] -> Trust3ROutput at (H, W)."""
         _check_points(X0, features)
-        params = self.niw(features, tuple(X0.shape[1:3]))
-        if self.mean is None:
+        hw = tuple(X0.shape[1:3])
+        if self.joint is not None:
+            y = self.joint(features, hw, fine)
+            n = len(NIW_RAW_CHANNELS)
+            params = niw_params_from_raw(y[:, :n].permute(0, 2, 3, 1))
+            refined = self.mean.refine(y[:, n:], X0) if self.mean is not None else None
+        else:
+            params = self.niw(features, hw, fine)
+            refined = self.mean(features, X0, fine) if self.mean is not None else None
+        if refined is None:
             return Trust3ROutput(m=X0, kappa=params.kappa, nu=params.nu, L=params.L)
-        refined = self.mean(features, X0)
         return Trust3ROutput(
             m=refined.m, kappa=params.kappa, nu=params.nu, L=params.L, gate=refined.gate
         )

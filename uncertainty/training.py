@@ -52,6 +52,7 @@ from datasets.errors import Trust3RError
 from uncertainty.backbone import BackboneConfig, RGBDBackbone, unproject_depth
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
+    UPSAMPLE_MODES,
     ConvHead,
     GaussianOutput,
     HeadConfig,
@@ -462,6 +463,7 @@ class FeatureSet:
 
     Attributes:
         features: (N, C, H/8, W/8) float32 [H, H'].
+        fine: (N, c1, H, W) float32 full-resolution decoder features.
         X0: (N, H, W, 3) float32 backbone points, metres.
         conf: (N, H, W) float32 backbone confidence >= 1.
         x_gt: (N, H, W, 3) float32 ground-truth points, metres.
@@ -469,6 +471,7 @@ class FeatureSet:
     """
 
     features: Tensor
+    fine: Tensor
     X0: Tensor
     conf: Tensor
     x_gt: Tensor
@@ -483,14 +486,16 @@ def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int 
                         ) -> FeatureSet:
     """Run the frozen backbone once over full frames (eval mode, no augmentation)."""
     backbone.eval()
-    parts: dict[str, list[Tensor]] = {k: [] for k in ("features", "X0", "conf", "x_gt", "valid")}
+    parts: dict[str, list[Tensor]] = {
+        k: [] for k in ("features", "fine", "X0", "conf", "x_gt", "valid")
+    }
     for start in range(0, len(frames), batch):
         idx = slice(start, min(start + batch, len(frames)))
         rgb, depth, gt, K = frames_to_tensors(frames, idx)
         out = backbone(rgb, depth, K)
         x_gt, valid = gt_points(gt, K, backbone.config.max_depth)
-        for k, v in (("features", out.features), ("X0", out.points), ("conf", out.conf),
-                     ("x_gt", x_gt), ("valid", valid)):
+        for k, v in (("features", out.features), ("fine", out.fine), ("X0", out.points),
+                     ("conf", out.conf), ("x_gt", x_gt), ("valid", valid)):
             parts[k].append(v)
     return FeatureSet(**{k: torch.cat(v) for k, v in parts.items()})
 
@@ -511,8 +516,9 @@ class GaussianResidualHead(nn.Module):
         self.config = config
         self.head = ConvHead(config, 4)
 
-    def forward(self, features: Tensor, X0: Tensor) -> GaussianOutput:
-        raw = self.head(features, tuple(X0.shape[1:3])).permute(0, 2, 3, 1)
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
+                ) -> GaussianOutput:
+        raw = self.head(features, tuple(X0.shape[1:3]), fine).permute(0, 2, 3, 1)
         return GaussianOutput(mean=X0 + raw[..., :3], var=var_from_raw(raw[..., 3]))
 
 
@@ -543,6 +549,8 @@ class HeadTrainConfig:
         val_every: epochs between validations (0: only at the end).
         crop_cells: (rows, cols) of feature cells of a random crop per step (pixels x
             ``head.upsample``), the analogue of the paper's random crops; None: full frames.
+        shared_trunk: trust3r only, one light head for the NIW and the mean outputs
+            (``Trust3RConfig.shared_trunk``).
     """
 
     kind: str
@@ -558,6 +566,7 @@ class HeadTrainConfig:
     mc_samples: int = 16
     val_every: int = 5
     crop_cells: tuple[int, int] | None = (12, 16)
+    shared_trunk: bool = False
 
     def __post_init__(self):
         if self.kind not in HEAD_KINDS:
@@ -573,10 +582,15 @@ class HeadTrainConfig:
         return self.base_lr * self.batch / 10.0
 
 
-def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5) -> nn.Module:
-    """An untrained head module of family ``kind`` (see ``HEAD_KINDS``)."""
+def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
+               shared_trunk: bool = False) -> nn.Module:
+    """An untrained head module of family ``kind`` (see ``HEAD_KINDS``).
+
+    ``shared_trunk``: trust3r only, one light head for the NIW and mean outputs
+    (``Trust3RConfig.shared_trunk``).
+    """
     if kind == "trust3r":
-        return Trust3RHead(Trust3RConfig(head))
+        return Trust3RHead(Trust3RConfig(head, shared_trunk=shared_trunk))
     if kind == "hetero":
         return HeteroHead(head)
     if kind == "mc_dropout":
@@ -588,21 +602,23 @@ def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5) -> nn.Module
     raise UnknownNameError("head kind", kind, HEAD_KINDS)
 
 
-def head_loss(kind: str, model: nn.Module, features: Tensor, X0: Tensor, x_gt: Tensor,
-              valid: Tensor, config: HeadTrainConfig) -> tuple[Tensor, dict[str, float]]:
+def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor, X0: Tensor,
+              x_gt: Tensor, valid: Tensor, config: HeadTrainConfig
+              ) -> tuple[Tensor, dict[str, float]]:
     """Training loss of one head family on a batch; (scalar loss, logged parts).
 
-    features (B, C, h, w), X0 and x_gt (B, H, W, 3) m, valid (B, H, W) bool. For an
+    features (B, C, h, w), fine (B, c1, H, W) (read only by heads configured with
+    ``fine_channels``), X0 and x_gt (B, H, W, 3) m, valid (B, H, W) bool. For an
     ``Ensemble`` ``model`` is a single member (members are trained one after the other).
     """
     if kind == "trust3r":
-        terms = niw_loss_terms(model(features, X0), x_gt, valid, config.niw_loss)
+        terms = niw_loss_terms(model(features, X0, fine), x_gt, valid, config.niw_loss)
         return terms.total, {"nll": float(terms.nll.detach()),
                              "evidence": float(terms.evidence.detach())}
     if kind == "nig":
-        loss = nig_loss(model(features, X0), x_gt, valid, config.nig_loss)
+        loss = nig_loss(model(features, X0, fine), x_gt, valid, config.nig_loss)
         return loss, {}
-    loss = gaussian_nll_loss(model(features, X0), x_gt, valid)
+    loss = gaussian_nll_loss(model(features, X0, fine), x_gt, valid)
     return loss, {}
 
 
@@ -632,6 +648,7 @@ def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrain
             idx = torch.from_numpy(order[s * config.batch:(s + 1) * config.batch])
             fy, fx, py, px = _crop_slices(train, config, np.random.default_rng([seed, epoch, s]))
             loss, parts = head_loss(kind, model, train.features[idx][..., fy, fx],
+                                    train.fine[idx, :, py, px],
                                     train.X0[idx][:, py, px], train.x_gt[idx][:, py, px],
                                     train.valid[idx][:, py, px], config)
             opt.zero_grad(set_to_none=True)
@@ -657,7 +674,8 @@ def evaluate_head(kind: str, model: nn.Module, data: FeatureSet, config: HeadTra
         members = model.members if isinstance(model, Ensemble) else [model]
         vals = []
         for member in members:
-            loss, parts = head_loss(kind, member, data.features[idx], data.X0[idx],
+            loss, parts = head_loss(kind, member, data.features[idx], data.fine[idx],
+                                    data.X0[idx],
                                     data.x_gt[idx], data.valid[idx], config)
             vals.append(float(loss))
             for k, v in parts.items():
@@ -682,7 +700,12 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
     if len(train) == 0:
         raise TrainingError("train_head: empty training set")
     torch.manual_seed(config.seed)
-    model = build_head(config.kind, config.head, ensemble_k=config.ensemble_k)
+    model = build_head(config.kind, config.head, ensemble_k=config.ensemble_k,
+                       shared_trunk=config.shared_trunk)
+    sample = train.fine[:: max(1, len(train) // 32)]
+    for module in model.modules():
+        if isinstance(module, ConvHead):
+            module.set_fine_statistics(sample)
     history: dict = {"val": [], "time_s": 0.0}
     t0 = time.perf_counter()
     state_path = Path(work_dir) / f"{config.kind}_state.pt" if work_dir is not None else None
@@ -774,10 +797,16 @@ def save_model(out_dir: str | Path, name: str, model: nn.Module, *, kind: str, c
 # --------------------------------------------------------------------------- CLI
 
 
-def default_head_config(kind: str, in_channels: int) -> HeadConfig:
-    """The shipped head shapes: light 3x3 stack at 1/8, pixel-shuffle x8 (MC dropout p 0.1)."""
+def default_head_config(kind: str, in_channels: int, fine_channels: int = 0, *,
+                        fine_hidden: int = 8, upsample_mode: str = "pixel_shuffle"
+                        ) -> HeadConfig:
+    """The shipped head shapes: light 3x3 stack at 1/8 on the tokens, pixel shuffle x8
+    (MC dropout p 0.1); ``fine_channels`` > 0 adds the full-resolution per-pixel MLP on the
+    backbone's fine features (an ablation)."""
     return HeadConfig(in_channels=in_channels, hidden=32, num_layers=2, upsample=8,
-                      dropout=0.1 if kind == "mc_dropout" else 0.0)
+                      upsample_mode=upsample_mode,
+                      dropout=0.1 if kind == "mc_dropout" else 0.0,
+                      fine_channels=fine_channels, fine_hidden=fine_hidden)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -797,6 +826,20 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="epochs of the baseline heads (default: --head-epochs)")
     p.add_argument("--ensemble-epochs", type=int, default=None,
                    help="epochs per ensemble member (default: --baseline-epochs)")
+    p.add_argument("--head-upsample", default="pixel_shuffle", choices=UPSAMPLE_MODES,
+                   help="token-to-pixel upsampling of the heads (%(default)s)")
+    p.add_argument("--head-fine-hidden", type=int, default=0,
+                   help="channels of a per-pixel MLP on the backbone's full-resolution "
+                        "features added to every head (an ablation; did not help here); "
+                        "0: heads read the 1/8 tokens only (%(default)s)")
+    p.add_argument("--trust3r-trunk", default="shared", choices=("shared", "separate"),
+                   help="trust3r: one light head for the NIW and mean outputs, or one each "
+                        "(%(default)s)")
+    p.add_argument("--lambda-evi", type=float, default=NIWLossConfig.lambda_evi,
+                   help="trust3r evidence regulariser weight (paper %(default)g)")
+    p.add_argument("--niw-regulariser", default=NIWLossConfig.variant,
+                   choices=("paper", "public_code"),
+                   help="trust3r evidence regulariser form (%(default)s)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     return p.parse_args(argv)
@@ -846,10 +889,16 @@ def main(argv: list[str] | None = None) -> int:
                     epochs = args.baseline_epochs
                 if kind == "ensemble" and args.ensemble_epochs:
                     epochs = args.ensemble_epochs
+                fine = backbone.config.fine_channels if args.head_fine_hidden > 0 else 0
+                head = default_head_config(kind, backbone.config.feature_channels, fine,
+                                           fine_hidden=args.head_fine_hidden or 8,
+                                           upsample_mode=args.head_upsample)
                 cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
-                                      base_lr=args.head_lr,
-                                      head=default_head_config(kind, backbone.config
-                                                               .feature_channels))
+                                      base_lr=args.head_lr, head=head,
+                                      shared_trunk=kind == "trust3r"
+                                      and args.trust3r_trunk == "shared",
+                                      niw_loss=NIWLossConfig(lambda_evi=args.lambda_evi,
+                                                             variant=args.niw_regulariser))
                 steps = epochs * math.ceil(len(feats["train"]) / cfg.batch) * (
                     cfg.ensemble_k if kind == "ensemble" else 1)
                 with tqdm(total=steps, desc=kind, unit="step") as bar:

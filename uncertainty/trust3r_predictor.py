@@ -142,7 +142,8 @@ def load_head(kind: str, checkpoint_dir: str | Path | None = None) -> tuple[nn.M
 
     state, entry = load_verified_state(kind, checkpoint_dir)
     cfg = entry["config"]
-    model = build_head(kind, HeadConfig(**cfg["head"]), ensemble_k=int(cfg["ensemble_k"]))
+    model = build_head(kind, HeadConfig(**cfg["head"]), ensemble_k=int(cfg["ensemble_k"]),
+                       shared_trunk=bool(cfg.get("shared_trunk", False)))
     model.load_state_dict(state)
     for p in model.parameters():
         p.requires_grad_(False)
@@ -208,7 +209,7 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
     if method not in METHODS:
         raise UnknownNameError("embedded method", method, METHODS)
     X0 = backbone_out.points.float()
-    feats = backbone_out.features
+    feats, fine = backbone_out.features, backbone_out.fine
     conf = backbone_out.conf
     common = {"X0": X0, "depth": backbone_out.depth.float(), "conf": conf}
     if method == "backbone":
@@ -216,7 +217,7 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
     if head is None:
         raise UncertaintyError(f"run_method: method {method!r} needs a head")
     if method == "trust3r":
-        out = head(feats, X0)
+        out = head(feats, X0, fine)
         kappa, nu, L = out.kappa.float(), out.nu.float(), out.L.float()
         unc, var_axes = {}, None
         if readouts:
@@ -227,25 +228,25 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
         return MethodOutput(points=m, unc=unc, kappa=kappa, nu=nu, L=L, var_axes=var_axes,
                             gate=None if out.gate is None else out.gate.float(), **common)
     if method == "hetero":
-        out = head(feats, X0)
+        out = head(feats, X0, fine)
         var = out.var.float()
         var_axes = var.unsqueeze(-1).expand(*var.shape, 3) if var.ndim == 3 else var
         return MethodOutput(points=X0, unc={"total": var_axes.sum(-1)}, var_axes=var_axes,
                             **common)
     if method == "nig":
-        p = head(feats, X0)
+        p = head(feats, X0, fine)
         dec = nig_decompose(p.v.float(), p.alpha.float(), p.beta.float())
         unc = {k: dec[k].sum(-1) for k in ("epistemic", "total", "aleatoric")}
         # Student-t variance of each coordinate: beta (1 + v) / (v (alpha - 1)) = total.
         return MethodOutput(points=p.gamma.float(), unc=unc, var_axes=dec.total, **common)
     if method == "ensemble":
-        outs = [member(feats, X0) for member in head.members]
+        outs = [member(feats, X0, fine) for member in head.members]
     else:  # mc_dropout
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(mc_seed)
             set_mc_dropout(head, True)
             try:
-                outs = [head(feats, X0) for _ in range(mc_samples)]
+                outs = [head(feats, X0, fine) for _ in range(mc_samples)]
             finally:
                 set_mc_dropout(head, False)
     mu, unc, var_axes = _gaussian_mixture([o.mean.float() for o in outs],

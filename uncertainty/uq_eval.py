@@ -34,7 +34,7 @@ import logging
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,7 @@ from datasets.errors import Trust3RError
 from datasets.synthetic_scene import Material
 from uncertainty import metrics
 from uncertainty.torch_dist import gaussian_nll, nig_nll, niw_logpdf
-from uncertainty.training import FrameSet, frames_to_tensors, gt_points
+from uncertainty.training import TEST_DATA, FrameSet, frames_to_tensors, gt_points
 from uncertainty.trust3r_predictor import (
     METHODS,
     READOUTS,
@@ -58,6 +58,7 @@ logger = logging.getLogger(__name__)
 
 
 DEFAULT_REAL_DIR = "../shared/data/tum/rgbd_dataset_freiburg1_rpy_first200"
+TEST_FRAMES = TEST_DATA.frames
 
 
 @dataclass(frozen=True)
@@ -188,7 +189,7 @@ def evaluate(frames: FrameSet, *, checkpoint_dir: str | Path | None = None,
             variants = [(method, True)] + ([("trust3r_nogate", False)]
                                            if method == "trust3r" else [])
             head = heads.get(method)
-            head_out = head(bb.features, bb.points) if method == "nig" else None
+            head_out = head(bb.features, bb.points, bb.fine) if method == "nig" else None
             for row, gated in variants:
                 out = run_method(method, bb, head, gated_residual=gated)
                 nll = _nll_map(method, out, x_gt, head_out)
@@ -298,6 +299,9 @@ def _parse_args(argv):
     p.add_argument("--out", default="benchmarks/uq", help="folder for results.json and plots")
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--max-frames", type=int, default=None, help="frames per test sequence")
+    p.add_argument("--test-frames", type=int, default=TEST_FRAMES,
+                   help="frames generated per held-out synthetic sequence (%(default)s; "
+                        "the report uses the default)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--latency-repeats", type=int, default=UQEvalConfig.latency_repeats)
     p.add_argument("--real", action="store_true",
@@ -312,7 +316,7 @@ def _parse_args(argv):
 def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
-    from uncertainty.training import TEST_DATA, ensure_synthetic_data, load_synthetic_frames
+    from uncertainty.training import ensure_synthetic_data, load_synthetic_frames
 
     args = _parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
@@ -327,7 +331,10 @@ def main(argv: list[str] | None = None) -> int:
                                          max_frames=args.max_frames)
             frames = load_real_frames(args.real_dir, real_config)
         else:
-            folders = ensure_synthetic_data(args.data_dir, TEST_DATA)
+            if args.test_frames < 1:
+                raise Trust3RError(f"--test-frames must be >= 1, got {args.test_frames}")
+            spec = replace(TEST_DATA, frames=args.test_frames)
+            folders = ensure_synthetic_data(args.data_dir, spec)
             frames = load_synthetic_frames(folders, max_frames=args.max_frames)
         config = UQEvalConfig(methods=methods,
                               latency_repeats=0 if args.real else args.latency_repeats)
@@ -354,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown_table(result))
         print(json.dumps(result["data"], indent=2))
         return 0
-    result["data"] = {"seeds": list(TEST_DATA.seeds), "frames_per_seq": TEST_DATA.frames,
+    result["data"] = {"seeds": list(TEST_DATA.seeds), "frames_per_seq": args.test_frames,
                       "fps": TEST_DATA.fps, "n_frames": len(frames)}
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     default_rows = [f"{m}/{READOUTS[m][0]}" for m in methods]

@@ -149,3 +149,43 @@ def test_keyframe_marginal_covariances(synthetic_small):
     # Uncertainty grows away from the anchored first keyframe.
     last = max(covs)
     assert np.trace(covs[last]) > np.trace(covs[0])
+
+
+class _RecordingPredictor:
+    """The sensor predictor, noting the thread of every call; fails at frame ``fail_at``."""
+
+    def __init__(self, fail_at=None):
+        self.inner = make_predictor("sensor")
+        self.threads = []
+        self.fail_at = fail_at
+
+    def predict(self, frame):
+        import threading
+
+        self.threads.append(threading.current_thread().name)
+        if frame.index == self.fail_at:
+            raise ValueError(f"bad frame {frame.index}")
+        return self.inner.predict(frame)
+
+
+@pytest.mark.parametrize("prefetch", [0, 2])
+def test_prediction_runs_ahead_in_the_prefetch_thread(synthetic_small, prefetch):
+    seq = TumSequence(synthetic_small, max_frames=6)
+    pred = _RecordingPredictor()
+    res = run_slam(seq, pred, PipelineConfig(prefetch=prefetch))
+    assert len(res.timestamps) == 6 and len(pred.threads) == 6
+    expected = "frame-prefetch" if prefetch else "MainThread"
+    assert set(pred.threads) == {expected}
+    # Per-frame time includes the prediction, so it is positive for every frame.
+    assert (res.frame_seconds > 0).all()
+
+
+def test_predictor_error_in_the_prefetch_thread_reaches_the_caller(synthetic_small, tmp_path):
+    seq = TumSequence(synthetic_small, max_frames=8)
+    out = tmp_path / "traj.txt"
+    with pytest.raises(ValueError, match="bad frame 5"):
+        run_slam(seq, _RecordingPredictor(fail_at=5), PipelineConfig(prefetch=2),
+                 trajectory_path=out)
+    # The frames tracked before the failure are on disk.
+    stamps, _ = read_trajectory(out)
+    assert len(stamps) == 5

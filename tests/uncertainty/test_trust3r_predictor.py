@@ -83,6 +83,7 @@ def test_corrupted_or_missing_checkpoint_fails_clearly(tmp_path):
 
 def test_shipped_models_reproduce_the_manifest_check_metrics(manifest, check_frames):
     from uncertainty.heads import HeadConfig
+    from uncertainty.losses import NIWLossConfig
     from uncertainty.training import (
         HeadTrainConfig,
         evaluate_backbone,
@@ -102,7 +103,8 @@ def test_shipped_models_reproduce_the_manifest_check_metrics(manifest, check_fra
         head, entry = load_head(kind)
         cfg = entry["config"]
         tc = HeadTrainConfig(kind=kind, head=HeadConfig(**cfg["head"]),
-                             ensemble_k=cfg["ensemble_k"])
+                             ensemble_k=cfg["ensemble_k"],
+                             niw_loss=NIWLossConfig(**cfg["niw_loss"]))
         got = evaluate_head(kind, head, feats, tc)
         assert got["loss"] == pytest.approx(entry["check_metrics"]["loss"], rel=1e-3,
                                             abs=1e-5), kind
