@@ -102,6 +102,8 @@ class BackboneOutput:
         dec: (B, c8, H/8, W/8) decoder features (MASt3R's H').
         fine: (B, c1, H, W) full-resolution decoder features (after GELU), the input of the
             backbone's own 1x1 depth/confidence projection.
+        conf: (B, H, W) DUSt3R confidence 1 + exp(x) >= 1.
+        features: (B, 2 c8, H/8, W/8) concatenated [H, H'] for the Trust3R heads.
     """
 
     points: Tensor
@@ -110,16 +112,8 @@ class BackboneOutput:
     enc: Tensor
     dec: Tensor
     fine: Tensor
-
-    @property
-    def conf(self) -> Tensor:
-        """(B, H, W) DUSt3R confidence 1 + exp(x) >= 1."""
-        return 1.0 + torch.exp(self.conf_logit.clamp_max(30.0))
-
-    @property
-    def features(self) -> Tensor:
-        """(B, 2 c8, H/8, W/8) concatenated [H, H'] for the Trust3R heads."""
-        return torch.cat([self.enc, self.dec], dim=1)
+    conf: Tensor
+    features: Tensor
 
 
 def fill_depth_holes(depth: Tensor, levels: int = 7, default: float = 2.0) -> Tensor:
@@ -260,8 +254,10 @@ class RGBDBackbone(nn.Module):
         residual = c.max_residual * torch.tanh(y[:, 0] / c.max_residual)
         z = (prior * torch.exp(residual.float())).clamp(c.min_depth, c.max_depth)
         points = unproject_depth(z, K.to(z.dtype))
-        return BackboneOutput(points=points, depth=z, conf_logit=y[:, 1].float(), enc=enc,
-                              dec=dec, fine=fine)
+        conf_logit = y[:, 1].float()
+        return BackboneOutput(points=points, depth=z, conf_logit=conf_logit, enc=enc, dec=dec,
+                              fine=fine, conf=1.0 + torch.exp(conf_logit.clamp_max(30.0)),
+                              features=torch.cat([enc, dec], dim=1))
 
 
 def rgb_to_tensor(rgb_u8) -> Tensor:

@@ -41,7 +41,7 @@ from uncertainty.torch_dist import (
     NIGParams,
     NIWParams,
     nig_params_from_raw,
-    niw_params_from_raw,
+    niw_params_from_raw_channels_first,
     var_from_raw,
 )
 
@@ -156,11 +156,21 @@ class ConvHead(nn.Module):
         else:
             self.fine_in = self.fine_out = None
 
-    def _upsample(self, y: Tensor, out_hw: tuple[int, int] | None) -> Tensor:
+    def _project_upsample(self, y: Tensor, out_hw: tuple[int, int] | None) -> Tensor:
+        """Output projection of the trunk's (B, hidden, h, w) map, then token-to-pixel."""
         f = self.config.upsample
         if self.shuffle:
-            y = pixel_shuffle(y, f)
-        elif f > 1:
+            # The 1x1 projection as one matrix product on the channels-last cells, with the
+            # pixel shuffle folded into the single reshape copy that follows (a 1x1 conv
+            # to out f^2 channels, then nn.PixelShuffle(f), in about half the time).
+            B, C, h, w = y.shape
+            out = self.output.out_channels // (f * f)
+            z = torch.addmm(self.output.bias, y.permute(0, 2, 3, 1).reshape(-1, C),
+                            self.output.weight.view(-1, C).t())
+            y = z.view(B, h, w, out, f, f).permute(0, 3, 1, 4, 2, 5).reshape(B, out, h * f, w * f)
+        else:
+            y = self.output(y)
+        if not self.shuffle and f > 1:
             y = F.interpolate(y, scale_factor=f, mode="bilinear", align_corners=False)
         if out_hw is not None and tuple(y.shape[-2:]) != tuple(out_hw):
             y = F.interpolate(y, size=tuple(out_hw), mode="bilinear", align_corners=False)
@@ -175,9 +185,9 @@ class ConvHead(nn.Module):
         """
         _check_features(features, self.config)
         if self.fine_in is None:
-            return self._upsample(self.output(self.trunk(features)), out_hw)
+            return self._project_upsample(self.trunk(features), out_hw)
         _check_fine(fine, features, self.config, out_hw)
-        y = self._upsample(self.output(self.trunk(features)), tuple(fine.shape[-2:]))
+        y = self._project_upsample(self.trunk(features), tuple(fine.shape[-2:]))
         fine = (fine - self.fine_mean) * self.fine_scale
         return y + self.fine_out(F.gelu(self.fine_in(fine)))
 
@@ -191,17 +201,6 @@ class ConvHead(nn.Module):
         std = fine.std(dim=(0, 2, 3), keepdim=True)
         self.fine_mean.copy_(mean)
         self.fine_scale.copy_(1.0 / std.clamp_min(1e-6))
-
-
-def pixel_shuffle(y: Tensor, f: int) -> Tensor:
-    """(B, C f^2, h, w) -> (B, C, f h, f w), the same map as ``nn.PixelShuffle(f)``.
-
-    Written as one view/permute/reshape: on one CPU thread this is about 3x faster than
-    ``F.pixel_shuffle`` for the heads' (1, 8 x 64, 30, 40) maps.
-    """
-    B, C, h, w = y.shape
-    c = C // (f * f)
-    return y.view(B, c, f, f, h, w).permute(0, 1, 4, 2, 5, 3).reshape(B, c, h * f, w * f)
 
 
 def _check_fine(fine: Tensor | None, features: Tensor, config: HeadConfig,
@@ -279,8 +278,7 @@ class NIWHead(nn.Module):
     def forward(self, features: Tensor, out_hw: tuple[int, int] | None = None,
                 fine: Tensor | None = None) -> NIWParams:
         """features (B, C, h, w) [+ fine] -> NIWParams: kappa, nu (B, H, W), L (B, H, W, 3, 3)."""
-        raw = self.head(features, out_hw, fine).permute(0, 2, 3, 1)
-        return niw_params_from_raw(raw)
+        return niw_params_from_raw_channels_first(self.head(features, out_hw, fine))
 
 
 class NIGHead(nn.Module):
@@ -376,17 +374,17 @@ class GatedResidualHead(nn.Module):
     exactly; the smoothing after upsampling is identity-initialised and touches only Delta
     and g. ``own_head=False`` keeps only the smoothing and the gate (``refine``), for a
     Trust3R head whose shared trunk predicts [Delta, g].
+
+    The smoothing is one depthwise-separable convolution over the four channels [Delta, g]
+    (its identity-initialised 1x1 may learn to mix them): one pass instead of two.
     """
 
     def __init__(self, config: GatedResidualConfig, own_head: bool = True):
         super().__init__()
         self.config = config
         self.head = ConvHead(config.head, 4) if own_head else None
-        self.smooth_delta = (
-            SeparableSmoothing(3, config.extra_pointwise) if config.smoothing else None
-        )
-        self.smooth_gate = (
-            SeparableSmoothing(1, config.extra_pointwise) if config.smoothing else None
+        self.smooth = (
+            SeparableSmoothing(4, config.extra_pointwise) if config.smoothing else None
         )
 
     def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
@@ -404,9 +402,9 @@ class GatedResidualHead(nn.Module):
                 f"GatedResidualHead.refine: expected raw (B, 4, {X0.shape[1]}, {X0.shape[2]}), "
                 f"got {tuple(y.shape)}"
             )
+        if self.smooth is not None:
+            y = self.smooth(y)
         delta, g = y[:, :3], y[:, 3:]
-        if self.smooth_delta is not None:
-            delta, g = self.smooth_delta(delta), self.smooth_gate(g)
         gate = torch.sigmoid(g[:, 0])
         delta = delta.permute(0, 2, 3, 1)
         return MeanRefinement(m=X0 + gate.unsqueeze(-1) * delta, gate=gate, delta=delta)
@@ -519,7 +517,7 @@ class Trust3RHead(nn.Module):
         if self.joint is not None:
             y = self.joint(features, hw, fine)
             n = len(NIW_RAW_CHANNELS)
-            params = niw_params_from_raw(y[:, :n].permute(0, 2, 3, 1))
+            params = niw_params_from_raw_channels_first(y[:, :n])
             refined = self.mean.refine(y[:, n:], X0) if self.mean is not None else None
         else:
             params = self.niw(features, hw, fine)

@@ -201,6 +201,39 @@ def niw_params_from_raw(
     return NIWParams(kappa=kappa, nu=nu, L=L.unflatten(-1, (3, 3)))
 
 
+def niw_params_from_raw_channels_first(
+    raw: Tensor,
+    *,
+    kappa_eps: float = KAPPA_EPS,
+    diag_eps: float = DIAG_EPS,
+    nu_eps: float = NU_EPS,
+) -> NIWParams:
+    """``niw_params_from_raw`` for a channels-first map, the layout a conv head produces.
+
+    Args:
+        raw: (B, 8, H, W) float, channels ``NIW_RAW_CHANNELS``.
+
+    Returns:
+        ``NIWParams`` with kappa, nu (B, H, W) and L (B, H, W, 3, 3) (a channels-last view of
+        a (B, 9, H, W) buffer): the same values as ``niw_params_from_raw(raw.permute(0, 2, 3,
+        1))``, computed on whole channel planes (about half its time at 320x240).
+    """
+    if raw.ndim != 4 or raw.shape[1] != len(NIW_RAW_CHANNELS):
+        raise UncertaintyError(
+            f"niw_params_from_raw_channels_first: expected (B, {len(NIW_RAW_CHANNELS)}, H, W) "
+            f"with channels {NIW_RAW_CHANNELS}, got {tuple(raw.shape)}"
+        )
+    positive = F.softplus(raw[:, :5])
+    kappa = positive[:, 0] + kappa_eps
+    nu = (D + 1) + positive[:, 1] + nu_eps
+    B, _, H, W = raw.shape
+    L = raw.new_zeros(B, 9, H, W)
+    L[:, 0::4] = positive[:, 2:5] + diag_eps
+    L[:, 3] = raw[:, 5]
+    L[:, 6:8] = raw[:, 6:8]
+    return NIWParams(kappa=kappa, nu=nu, L=L.permute(0, 2, 3, 1).unflatten(-1, (3, 3)))
+
+
 def scale_matrix(L: Tensor) -> Tensor:
     """Psi = L L^T, (*, 3, 3), m^2, for L (*, 3, 3) metres."""
     return L @ L.transpose(-1, -2)

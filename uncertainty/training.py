@@ -12,6 +12,7 @@ Two stages, each a plain function with keyword arguments (the CLI only maps flag
    lr 3e-4 scaled by batch / 10, cosine schedule, no warm-up. Families (``HEAD_KINDS``):
 
    - ``trust3r``: ``Trust3RHead`` (NIW head + gated residual mean), ``niw_loss``.
+   - ``trust3r_x0``: the ablation without the gated residual (NIW head on m = X0).
    - ``hetero``: ``HeteroHead`` on the frozen mean, Gaussian NLL.
    - ``mc_dropout``: ``GaussianResidualHead`` with Dropout2d (T passes at test time).
    - ``ensemble``: K independently seeded ``GaussianResidualHead`` members.
@@ -74,7 +75,10 @@ from uncertainty.torch_dist import var_from_raw
 logger = logging.getLogger(__name__)
 
 #: Head families trained on the frozen backbone features.
-HEAD_KINDS: tuple[str, ...] = ("trust3r", "hetero", "mc_dropout", "ensemble", "nig")
+HEAD_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0", "hetero", "mc_dropout", "ensemble",
+                               "nig")
+#: The Trust3R family: with the gated residual mean, and the ablation trained with m = X0.
+TRUST3R_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0")
 
 #: Seeds of the synthetic sequences: train, validation (periodic and manifest), held-out test.
 TRAIN_SEEDS: tuple[int, ...] = tuple(range(1000, 1012))
@@ -587,10 +591,11 @@ def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
     """An untrained head module of family ``kind`` (see ``HEAD_KINDS``).
 
     ``shared_trunk``: trust3r only, one light head for the NIW and mean outputs
-    (``Trust3RConfig.shared_trunk``).
+    (``Trust3RConfig.shared_trunk``). ``trust3r_x0`` is the NIW head alone (m = X0).
     """
-    if kind == "trust3r":
-        return Trust3RHead(Trust3RConfig(head, shared_trunk=shared_trunk))
+    if kind in TRUST3R_KINDS:
+        return Trust3RHead(Trust3RConfig(head, gated_residual=kind == "trust3r",
+                                         shared_trunk=shared_trunk))
     if kind == "hetero":
         return HeteroHead(head)
     if kind == "mc_dropout":
@@ -611,7 +616,7 @@ def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor, X0: T
     ``fine_channels``), X0 and x_gt (B, H, W, 3) m, valid (B, H, W) bool. For an
     ``Ensemble`` ``model`` is a single member (members are trained one after the other).
     """
-    if kind == "trust3r":
+    if kind in TRUST3R_KINDS:
         terms = niw_loss_terms(model(features, X0, fine), x_gt, valid, config.niw_loss)
         return terms.total, {"nll": float(terms.nll.detach()),
                              "evidence": float(terms.evidence.detach())}
@@ -885,7 +890,7 @@ def main(argv: list[str] | None = None) -> int:
             feats = {k: precompute_features(backbone, data[k]) for k in ("train", "val", "check")}
             for kind in heads:
                 epochs = args.head_epochs
-                if kind != "trust3r" and args.baseline_epochs:
+                if kind not in TRUST3R_KINDS and args.baseline_epochs:
                     epochs = args.baseline_epochs
                 if kind == "ensemble" and args.ensemble_epochs:
                     epochs = args.ensemble_epochs
@@ -895,7 +900,7 @@ def main(argv: list[str] | None = None) -> int:
                                            upsample_mode=args.head_upsample)
                 cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
                                       base_lr=args.head_lr, head=head,
-                                      shared_trunk=kind == "trust3r"
+                                      shared_trunk=kind in TRUST3R_KINDS
                                       and args.trust3r_trunk == "shared",
                                       niw_loss=NIWLossConfig(lambda_evi=args.lambda_evi,
                                                              variant=args.niw_regulariser))

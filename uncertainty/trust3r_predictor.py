@@ -8,6 +8,7 @@ resolution (the frame arrives already resized to the tracking resolution):
 method     Prediction fields                                                     scalar u
 ========== ===================================================================== ==========
 trust3r    points = refined mean m, conf, kappa, nu, L (NIW, TRUST3R.md sec. 2)  epi trace
+trust3r_x0 points = X0, conf, kappa, nu, L (NIW head trained without the mean)    epi trace
 backbone   points = X0, conf (DUSt3R confidence)                                 -log c
 hetero     points = X0, conf, var (isotropic, m^2)                               3 var
 mc_dropout points = MC mean, conf, cov (diagonal, T = 16 passes)                 trace cov
@@ -52,10 +53,14 @@ MANIFEST_NAME = "manifest.json"
 #: Folder of the shipped checkpoints.
 DEFAULT_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 #: Methods of ``EmbeddedPredictor`` (registry names in ``PREDICTOR_NAMES``).
-METHODS: tuple[str, ...] = ("trust3r", "backbone", "hetero", "mc_dropout", "ensemble", "nig")
+METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0", "backbone", "hetero", "mc_dropout",
+                            "ensemble", "nig")
+#: Methods whose output is the NIW evidential distribution.
+NIW_METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0")
 #: Uncertainty readouts of ``MethodOutput.unc`` per method (first: the default ranking).
 READOUTS: dict[str, tuple[str, ...]] = {
     "trust3r": ("epistemic", "total", "aleatoric"),
+    "trust3r_x0": ("epistemic", "total", "aleatoric"),
     "backbone": ("neg_log_conf",),
     "hetero": ("total",),
     "mc_dropout": ("total", "epistemic", "aleatoric"),
@@ -216,7 +221,7 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
         return MethodOutput(points=X0, unc={"neg_log_conf": -torch.log(conf)}, **common)
     if head is None:
         raise UncertaintyError(f"run_method: method {method!r} needs a head")
-    if method == "trust3r":
+    if method in NIW_METHODS:
         out = head(feats, X0, fine)
         kappa, nu, L = out.kappa.float(), out.nu.float(), out.L.float()
         unc, var_axes = {}, None
@@ -356,7 +361,7 @@ def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
     valid = np.isfinite(points).all(-1) & (z > config.min_depth) & (z < config.max_depth)
     fields: dict = {"conf": np32(out.conf)}
     method = config.method
-    if method == "trust3r":
+    if method in NIW_METHODS:
         fields.update(kappa=np32(out.kappa), nu=np32(out.nu), L=np32(out.L))
     elif method == "hetero":
         fields["var"] = np32(out.var_axes[..., 0])

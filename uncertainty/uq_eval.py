@@ -12,7 +12,7 @@ per-image numbers are averaged over the dataset:
 - transparent-object reliability: AUROC of the uncertainty for the glass boundary ring
   (``metrics.ring_mask``), over images that contain glass;
 - readout ablation (aleatoric / epistemic / total traces) and the gated-residual ablation
-  (trust3r with m = X0);
+  (``trust3r_x0``, trained without the gated residual);
 - latency: ms per 320x240 frame (batch 1) of the backbone and of each head, fp32 (and the
   backbone under bf16 autocast), median of repeats, in the current torch thread setting.
 
@@ -47,6 +47,7 @@ from uncertainty.torch_dist import gaussian_nll, nig_nll, niw_logpdf
 from uncertainty.training import TEST_DATA, FrameSet, frames_to_tensors, gt_points
 from uncertainty.trust3r_predictor import (
     METHODS,
+    NIW_METHODS,
     READOUTS,
     MethodOutput,
     load_backbone,
@@ -132,7 +133,7 @@ class UQEvalConfig:
 def _nll_map(method: str, out: MethodOutput, x_gt: torch.Tensor, head_out=None
              ) -> torch.Tensor | None:
     """(B, H, W) per-point NLL (nats) of x_gt in the raw frame, or None (backbone)."""
-    if method == "trust3r":
+    if method in NIW_METHODS:
         return -niw_logpdf(x_gt, out.points, out.kappa, out.nu, out.L)
     if method in ("hetero", "mc_dropout", "ensemble"):
         return gaussian_nll(x_gt, out.points, out.var_axes)
@@ -171,8 +172,7 @@ def evaluate(frames: FrameSet, *, checkpoint_dir: str | Path | None = None,
 
     Returns:
         dict with "rows" {row: averaged metrics}, "curves" {row: mean risk curve (list)},
-        "latency_ms" {name: ms}, "n_frames". Row names are ``method/readout``, plus
-        ``trust3r_nogate/<readout>`` for the m = X0 ablation.
+        "latency_ms" {name: ms}, "n_frames". Row names are ``method/readout``.
     """
     backbone = load_backbone(checkpoint_dir)
     heads = {m: load_head(m, checkpoint_dir)[0] for m in config.methods if m != "backbone"}
@@ -186,23 +186,20 @@ def evaluate(frames: FrameSet, *, checkpoint_dir: str | Path | None = None,
         x_gt, valid = gt_points(gt, K, backbone.config.max_depth)
         mask = valid & torch.isfinite(bb.points).all(-1)
         for method in config.methods:
-            variants = [(method, True)] + ([("trust3r_nogate", False)]
-                                           if method == "trust3r" else [])
             head = heads.get(method)
             head_out = head(bb.features, bb.points, bb.fine) if method == "nig" else None
-            for row, gated in variants:
-                out = run_method(method, bb, head, gated_residual=gated)
-                nll = _nll_map(method, out, x_gt, head_out)
-                for b in range(rgb.shape[0]):
-                    glass = (None if frames.material is None
-                             else frames.material[start + b] == glass_id)
-                    reports, rc = _image_report(
-                        out.points[b].numpy(), x_gt[b].numpy(), mask[b].numpy(),
-                        {k: v[b].numpy() for k, v in out.unc.items()},
-                        None if nll is None else nll[b].numpy(), glass, config)
-                    for readout, r in reports.items():
-                        per_row.setdefault(f"{row}/{readout}", []).append(r)
-                        curves.setdefault(f"{row}/{readout}", []).append(rc[readout])
+            out = run_method(method, bb, head)
+            nll = _nll_map(method, out, x_gt, head_out)
+            for b in range(rgb.shape[0]):
+                glass = (None if frames.material is None
+                         else frames.material[start + b] == glass_id)
+                reports, rc = _image_report(
+                    out.points[b].numpy(), x_gt[b].numpy(), mask[b].numpy(),
+                    {k: v[b].numpy() for k, v in out.unc.items()},
+                    None if nll is None else nll[b].numpy(), glass, config)
+                for readout, r in reports.items():
+                    per_row.setdefault(f"{method}/{readout}", []).append(r)
+                    curves.setdefault(f"{method}/{readout}", []).append(rc[readout])
         if progress is not None:
             progress(rgb.shape[0])
     rows = {k: metrics.average_reports(v, skip_nan=True) for k, v in per_row.items()}
@@ -216,40 +213,49 @@ def evaluate(frames: FrameSet, *, checkpoint_dir: str | Path | None = None,
     return result
 
 
-def _median_ms(fn: Callable[[], object], repeats: int) -> float:
-    for _ in range(2):
+def _interleaved_median_ms(fns: dict[str, Callable[[], object]], repeats: int
+                           ) -> dict[str, float]:
+    """Median ms of each callable, timed in rounds (each round runs every callable once), so
+    that drifts in machine load hit all of them alike and their ratios stay meaningful."""
+    for fn in fns.values():
         fn()
-    times = []
+        fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(times))
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {name: 1e3 * float(np.median(v)) for name, v in times.items()}
 
 
 @torch.inference_mode()
 def measure_latency(backbone, heads: dict, frames: FrameSet, config: UQEvalConfig
                     ) -> dict[str, float]:
     """Median ms per frame (batch 1, the first frame's size): backbone fp32 and bf16, and
-    each method's heads on the backbone output (fp32)."""
+    each method's heads on the backbone output (fp32), timed interleaved (see
+    ``_interleaved_median_ms``); ``head_<method>_ratio`` is head / backbone fp32."""
     rgb, depth, _, K = frames_to_tensors(frames, slice(0, 1))
-    n = config.latency_repeats
-    out = {"backbone_fp32": _median_ms(lambda: backbone(rgb, depth, K), n)}
+    bb = backbone(rgb, depth, K)
 
     def bf16():
         with torch.autocast("cpu", dtype=torch.bfloat16):
             return backbone(rgb, depth, K)
 
-    out["backbone_bf16"] = _median_ms(bf16, n)
-    bb = backbone(rgb, depth, K)
+    fns: dict[str, Callable[[], object]] = {
+        "backbone_fp32": lambda: backbone(rgb, depth, K),
+        "backbone_bf16": bf16,
+        "head_backbone_conf": lambda: run_method("backbone", bb, None),
+    }
     for method, head in heads.items():
         # What the predictor runs (no closed-form readouts), then with the readouts.
-        out[f"head_{method}"] = _median_ms(
-            lambda m=method, h=head: run_method(m, bb, h, readouts=False), n)
+        fns[f"head_{method}"] = lambda m=method, h=head: run_method(m, bb, h, readouts=False)
         if method == "trust3r":
-            out["head_trust3r_with_readouts"] = _median_ms(lambda h=head: run_method(
-                "trust3r", bb, h), n)
-    out["head_backbone_conf"] = _median_ms(lambda: run_method("backbone", bb, None), n)
+            fns["head_trust3r_with_readouts"] = lambda h=head: run_method("trust3r", bb, h)
+    out = _interleaved_median_ms(fns, config.latency_repeats)
+    for name in list(out):
+        if name.startswith("head_"):
+            out[f"{name}_ratio"] = out[name] / out["backbone_fp32"]
     out["torch_threads"] = float(torch.get_num_threads())
     return out
 

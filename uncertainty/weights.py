@@ -466,9 +466,9 @@ def _niw_decompositions(fp, fq, variant):
 
 
 def _make_niw_isotropic(readout: str) -> Callable:
-    def scheme(n, R, fp, fq, residual, *, variant):
+    def scheme(n, R, fp, fq, residual, *, variant, sigma_floor):
         dp, dq = _niw_decompositions(fp, fq, variant)
-        tr = dp.readout(readout) + dq.readout(readout)
+        tr = dp.readout(readout) + dq.readout(readout) + 6.0 * sigma_floor**2
         ok = np.isfinite(tr) & (tr > 0)
         return _iso_rows(np.divide(3.0, tr, out=np.zeros_like(tr), where=ok)), ok
 
@@ -478,6 +478,8 @@ def _make_niw_isotropic(readout: str) -> Callable:
     points (``uncertainty.niw.decompose``; option ``variant`` = "paper" (default) or
     "public_code"), ``w = 1 / (tr S_p + tr S_q)`` -- the trace of the fused pair covariance
     R S_p R^T + S_q, which is rotation invariant -- and ``info = 3 w I`` (so weight = 3 w).
+    Option ``sigma_floor`` (metres, default 0) adds ``sigma_floor^2 I`` to each point's
+    covariance, a noise floor that bounds how much one point can outweigh another.
     The factor 3 makes it equal to ``niw_full``'s inverse when both covariances are
     isotropic, so the two are on the same scale. The paper ranks by the epistemic trace
     (TRUST3R.md section 2), i.e. ``niw_epi``.
@@ -485,20 +487,23 @@ def _make_niw_isotropic(readout: str) -> Callable:
     return scheme
 
 
-def _niw_full(n, R, fp, fq, residual, *, readout, variant):
+def _niw_full(n, R, fp, fq, residual, *, readout, variant, sigma_floor):
     """Full Trust3R information ``W = (R S_p R^T + S_q)^-1`` from NIW covariances.
 
     Fields: ``kappa``, ``nu``, ``L``. S = the chosen decomposition covariance: option
     ``readout`` in "aleatoric", "epistemic", "total" (default "total" = the Student-t
     predictive covariance Cov[x] under the paper variant, the covariance a Gaussian factor
-    should use); option ``variant`` "paper" (default) or "public_code" (diagonal S).
+    should use); option ``variant`` "paper" (default) or "public_code" (diagonal S);
+    option ``sigma_floor`` (metres, default 0) adds ``sigma_floor^2 I`` to each S.
     """
     if readout not in niw.READOUTS:
         raise UnknownNameError("NIW readout", readout, niw.READOUTS)
     dp, dq = _niw_decompositions(fp, fq, variant)
     sp = np.moveaxis(dp.packed(readout), -1, 0)
     sq = np.moveaxis(dq.packed(readout), -1, 0)
-    return _inv_rows(_rotate_rows(R, sp) + sq)
+    fused = _rotate_rows(R, sp) + sq
+    fused[:3] += 2.0 * sigma_floor**2  # packed rows 0-2 are the diagonal
+    return _inv_rows(fused)
 
 
 def _student_t(n, R, fp, fq, residual):
@@ -544,7 +549,7 @@ def _hetero(n, R, fp, fq, residual):
 
 
 _NIW = ("kappa", "nu", "L")
-_VARIANT = {"variant": "paper"}
+_VARIANT = {"variant": "paper", "sigma_floor": 0.0}
 SCHEMES: Mapping[str, Scheme] = MappingProxyType(
     {
         s.name: s
@@ -561,7 +566,8 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
             Scheme("niw_alea", _NIW, _VARIANT, _make_niw_isotropic("aleatoric")),
             Scheme("niw_epi", _NIW, _VARIANT, _make_niw_isotropic("epistemic")),
             Scheme("niw_total", _NIW, _VARIANT, _make_niw_isotropic("total")),
-            Scheme("niw_full", _NIW, {"readout": "total", "variant": "paper"}, _niw_full),
+            Scheme("niw_full", _NIW, {"readout": "total", "variant": "paper", "sigma_floor": 0.0},
+                   _niw_full),
             Scheme("student_t", _NIW, {}, _student_t, uses_residual=True),
             Scheme("hetero", (("cov", "var"),), {}, _hetero),
         )

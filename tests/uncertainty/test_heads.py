@@ -271,3 +271,22 @@ def test_niw_head_learns_larger_variance_where_noise_is_larger():
     # Roughly calibrated: within a factor 3 of the true per-axis variance.
     assert 0.02**2 / 3 < left < 3 * 0.02**2
     assert 0.2**2 / 3 < right < 3 * 0.2**2
+
+
+@pytest.mark.parametrize("mode", ["pixel_shuffle", "bilinear"])
+def test_conv_head_projection_equals_conv_then_upsampling(mode):
+    """The fused projection + shuffle equals a 1x1 conv followed by nn.PixelShuffle (or
+    bilinear upsampling), with trained-like (non-zero) output weights."""
+    torch.manual_seed(0)
+    cfg = H.HeadConfig(in_channels=6, hidden=5, num_layers=1, upsample=4, upsample_mode=mode)
+    head = H.ConvHead(cfg, 3)
+    nn.init.normal_(head.output.weight)
+    nn.init.normal_(head.output.bias)
+    x = torch.randn(2, 6, 3, 5)
+    ref = head.output(head.trunk(x))
+    if mode == "pixel_shuffle":
+        ref = nn.PixelShuffle(4)(ref)
+    else:
+        ref = torch.nn.functional.interpolate(ref, scale_factor=4, mode="bilinear",
+                                              align_corners=False)
+    torch.testing.assert_close(head(x), ref, rtol=1e-5, atol=1e-5)

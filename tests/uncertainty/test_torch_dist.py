@@ -403,3 +403,18 @@ def test_nig_and_gaussian_float32_extremes_are_finite(residual):
     nll_log = td.gaussian_nll(x, mu, log_var=s)
     assert _all_finite(nll_var, nll_log)
     assert _all_finite(torch.autograd.grad((nll_var + nll_log).sum(), s)[0])
+
+
+def test_channels_first_niw_map_equals_the_channels_last_one():
+    from uncertainty.torch_dist import niw_params_from_raw, niw_params_from_raw_channels_first
+
+    g = torch.Generator().manual_seed(3)
+    raw = torch.randn(2, 8, 5, 7, generator=g, dtype=torch.float64, requires_grad=True)
+    a = niw_params_from_raw_channels_first(raw)
+    b = niw_params_from_raw(raw.permute(0, 2, 3, 1))
+    for name in ("kappa", "nu", "L"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert torch.autograd.gradcheck(
+        lambda r: niw_params_from_raw_channels_first(r).L, (raw,))
+    with pytest.raises(UncertaintyError, match=r"expected \(B, 8, H, W\)"):
+        niw_params_from_raw_channels_first(raw[:, :7])

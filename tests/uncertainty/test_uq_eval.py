@@ -22,14 +22,14 @@ def _finite_rows(rows: dict, names: list[str]) -> None:
 def test_cli_writes_results_plot_and_latency(tmp_path, capsys):
     out = tmp_path / "uq"
     rc = uq_eval.main(["--data-dir", str(tmp_path / "data"), "--out", str(out),
-                       "--methods", "backbone,trust3r,hetero", "--test-frames", "2",
+                       "--methods", "backbone,trust3r,trust3r_x0,hetero", "--test-frames", "2",
                        "--latency-repeats", "1"])
     assert rc == 0
     result = json.loads((out / "results.json").read_text())
     assert result["n_frames"] == 4 and result["data"]["frames_per_seq"] == 2
     _finite_rows(result["rows"], ["backbone/neg_log_conf", "trust3r/epistemic",
                                   "trust3r/total", "trust3r/aleatoric",
-                                  "trust3r_nogate/epistemic", "hetero/total"])
+                                  "trust3r_x0/epistemic", "hetero/total"])
     # NLL exists for the probabilistic heads only; the confidence has no density.
     assert math.isfinite(result["rows"]["trust3r/epistemic"]["nll"])
     assert (out / "risk_coverage.png").stat().st_size > 1000

@@ -77,6 +77,21 @@ def test_niw_isotropic_is_three_over_fused_trace(scheme, readout):
     np.testing.assert_allclose(res.info, (3 / tr)[:, None, None] * np.eye(3), rtol=1e-10)
 
 
+def test_sigma_floor_adds_an_isotropic_covariance_to_each_point():
+    rng = np.random.default_rng(6)
+    pp, pq, R = _niw_pred(rng, 30), _niw_pred(rng, 30), _rot(7)
+    floor = 0.01
+    full = W.compute("niw_full", R, pp, pq, sigma_floor=floor)
+    ref = np.linalg.inv(R @ _total_ref(pp) @ R.T + _total_ref(pq) + 2 * floor**2 * np.eye(3))
+    np.testing.assert_allclose(full.info, ref, rtol=1e-8)
+    d = [niw.decompose(p["kappa"], p["nu"], p["L"], "paper") for p in (pp, pq)]
+    tr = sum(np.trace(x["epistemic"], axis1=1, axis2=2) for x in d) + 6 * floor**2
+    iso = W.compute("niw_epi", R, pp, pq, sigma_floor=floor)
+    np.testing.assert_allclose(iso.weight, 3 / tr, rtol=1e-10)
+    # The floor bounds the weight of the most confident points.
+    assert iso.weight.max() <= 1 / (2 * floor**2) + 1e-9
+
+
 def test_niw_isotropic_equals_full_when_covariances_are_isotropic():
     rng = np.random.default_rng(6)
     pp, pq = _niw_pred(rng, 20), _niw_pred(rng, 20)
