@@ -491,7 +491,12 @@ class Trust3ROutput:
 
 
 class Trust3RHead(nn.Module):
-    """GatedResidualHead + NIWHead on the same features (TRUST3R.md sections 2 and 4)."""
+    """NIW parameters + gated residual mean on the same features (TRUST3R.md sections 2, 4).
+
+    With ``Trust3RConfig.shared_trunk`` one ``ConvHead`` predicts the 8 NIW channels and the
+    4 [Delta, g] channels (the shipped model: half the cost of two heads, same quality);
+    otherwise an ``NIWHead`` and a ``GatedResidualHead`` each have their own weights.
+    """
 
     def __init__(self, config: Trust3RConfig):
         super().__init__()

@@ -154,6 +154,14 @@ def test_baseline_predictors_fill_their_fields(name, synthetic_frame):
         assert pred.cov is not None and (np.diagonal(pred.cov, axis1=-2, axis2=-1) > 0).all()
 
 
+def test_no_gated_residual_ablation_predicts_niw_on_the_backbone_points(synthetic_frame):
+    x0 = make_predictor("trust3r", method="trust3r_x0").predict(synthetic_frame)
+    backbone = make_predictor("trust3r", method="backbone").predict(synthetic_frame)
+    assert x0.source == "embedded_trust3r_x0"
+    _check_niw(x0, (240, 320))
+    np.testing.assert_array_equal(x0.points, backbone.points)  # m = X0 by construction
+
+
 def test_odd_resolution_is_padded_and_cropped(synthetic_frame):
     from datasets.frame import Frame
 
