@@ -290,3 +290,29 @@ def test_conv_head_projection_equals_conv_then_upsampling(mode):
         ref = torch.nn.functional.interpolate(ref, scale_factor=4, mode="bilinear",
                                               align_corners=False)
     torch.testing.assert_close(head(x), ref, rtol=1e-5, atol=1e-5)
+
+
+def test_fine_feature_path_starts_at_zero_standardises_and_checks_its_input():
+    torch.manual_seed(1)
+    cfg = H.HeadConfig(in_channels=6, hidden=5, num_layers=1, upsample=4, fine_channels=3,
+                       fine_hidden=4)
+    head = H.ConvHead(cfg, 2)
+    x, fine = torch.randn(2, 6, 3, 5), 10.0 + 5.0 * torch.randn(2, 3, 12, 20)
+    assert torch.count_nonzero(head(x, fine=fine)) == 0  # both output layers start at zero
+    head.set_fine_statistics(fine)
+    z = (fine - head.fine_mean) * head.fine_scale
+    torch.testing.assert_close(z.mean(dim=(0, 2, 3)), torch.zeros(3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(z.std(dim=(0, 2, 3)), torch.ones(3), atol=1e-4, rtol=0)
+    # The fine path reaches the output once its last layer is non-zero, pixel by pixel.
+    nn.init.normal_(head.fine_out.weight)
+    y = head(x, fine=fine)
+    fine2 = fine.clone()
+    fine2[0, :, 7, 9] += 3.0
+    diff = (head(x, fine=fine2) - y).abs().sum(1)
+    assert diff[0, 7, 9] > 0 and torch.count_nonzero(diff) == 1
+    with pytest.raises(UncertaintyError, match="without the backbone's full-resolution"):
+        head(x)
+    with pytest.raises(UncertaintyError, match=r"expected \(B=2, 3, H, W\)"):
+        head(x, fine=fine[:, :2])
+    with pytest.raises(UncertaintyError, match="output size asked"):
+        head(x, out_hw=(10, 10), fine=fine)
