@@ -189,16 +189,32 @@ def niw_params_from_raw(
         (torch.Size([2, 3, 3]), 0.6931)
     """
     _check_last("niw_params_from_raw", raw, len(NIW_RAW_CHANNELS), NIW_RAW_CHANNELS)
-    # One softplus over the five positive channels and strided writes into a zero (*, 9)
-    # buffer: half the time of per-channel softplus + stack at 320x240.
-    positive = F.softplus(raw[..., :5])
-    kappa = positive[..., 0] + kappa_eps
-    nu = (D + 1) + positive[..., 1] + nu_eps
-    L = raw.new_zeros(*raw.shape[:-1], 9)
-    L[..., 0::4] = positive[..., 2:5] + diag_eps  # l00, l11, l22 (row-major 0, 4, 8)
-    L[..., 3] = raw[..., 5]  # l10
-    L[..., 6:8] = raw[..., 6:8]  # l20, l21
-    return NIWParams(kappa=kappa, nu=nu, L=L.unflatten(-1, (3, 3)))
+    return _niw_params_along(raw, raw.ndim - 1, kappa_eps, diag_eps, nu_eps)
+
+
+def _niw_params_along(raw: Tensor, dim: int, kappa_eps: float, diag_eps: float,
+                      nu_eps: float) -> NIWParams:
+    """The raw -> NIW map with the 8 channels on axis ``dim``; L has its 3x3 last.
+
+    One softplus over the five positive channels and strided writes into a zero buffer with
+    9 channels on ``dim``: half the time of per-channel softplus + stack at 320x240.
+    """
+
+    def at(index) -> tuple:
+        key = [slice(None)] * raw.ndim
+        key[dim] = index
+        return tuple(key)
+
+    positive = F.softplus(raw[at(slice(0, 5))])
+    kappa = positive[at(0)] + kappa_eps
+    nu = (D + 1) + positive[at(1)] + nu_eps
+    shape = list(raw.shape)
+    shape[dim] = 9
+    L = raw.new_zeros(shape)
+    L[at(slice(0, None, 4))] = positive[at(slice(2, 5))] + diag_eps  # l00, l11, l22
+    L[at(3)] = raw[at(5)]  # l10
+    L[at(slice(6, 8))] = raw[at(slice(6, 8))]  # l20, l21
+    return NIWParams(kappa=kappa, nu=nu, L=L.movedim(dim, -1).unflatten(-1, (3, 3)))
 
 
 def niw_params_from_raw_channels_first(
@@ -223,15 +239,7 @@ def niw_params_from_raw_channels_first(
             f"niw_params_from_raw_channels_first: expected (B, {len(NIW_RAW_CHANNELS)}, H, W) "
             f"with channels {NIW_RAW_CHANNELS}, got {tuple(raw.shape)}"
         )
-    positive = F.softplus(raw[:, :5])
-    kappa = positive[:, 0] + kappa_eps
-    nu = (D + 1) + positive[:, 1] + nu_eps
-    B, _, H, W = raw.shape
-    L = raw.new_zeros(B, 9, H, W)
-    L[:, 0::4] = positive[:, 2:5] + diag_eps
-    L[:, 3] = raw[:, 5]
-    L[:, 6:8] = raw[:, 6:8]
-    return NIWParams(kappa=kappa, nu=nu, L=L.permute(0, 2, 3, 1).unflatten(-1, (3, 3)))
+    return _niw_params_along(raw, 1, kappa_eps, diag_eps, nu_eps)
 
 
 def scale_matrix(L: Tensor) -> Tensor:
