@@ -56,18 +56,28 @@ class SensorPredictorConfig:
     covariance: bool = False
 
 
+def config_from_options(cls, config, options: dict, what: str):
+    """A predictor's config: ``config`` itself, or ``cls(**options)``; not both.
+
+    Raises:
+        PredictorError: both given, or an option ``cls`` does not have (names ``what``).
+    """
+    if config is not None and options:
+        raise PredictorError(f"{what}: pass either config or keyword options")
+    try:
+        return config or cls(**options)
+    except TypeError as exc:
+        raise PredictorError(f"{what}: {exc}") from None
+
+
 class SensorPredictor:
     """Pointmap = unprojected measured depth; covariance from the depth noise model."""
 
     name = "sensor"
 
     def __init__(self, config: SensorPredictorConfig | None = None, **options):
-        if config is not None and options:
-            raise PredictorError("sensor predictor: pass either config or keyword options")
-        try:
-            self.config = config or SensorPredictorConfig(**options)
-        except TypeError as exc:
-            raise PredictorError(f"sensor predictor: {exc}") from None
+        self.config = config_from_options(SensorPredictorConfig, config, options,
+                                          "sensor predictor")
 
     def predict(self, frame: Frame) -> Prediction:
         """Prediction of ``frame`` at its own resolution (points float32, cov m^2)."""

@@ -50,7 +50,7 @@ from torch import Tensor, nn
 from datasets import tum
 from datasets.camera import TUM_DEPTH_SCALE
 from datasets.errors import Trust3RError
-from uncertainty.backbone import BackboneConfig, RGBDBackbone, unproject_depth
+from uncertainty.backbone import BackboneConfig, RGBDBackbone, rgb_to_tensor, unproject_depth
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
     UPSAMPLE_MODES,
@@ -300,9 +300,8 @@ def gt_points(gt_depth: Tensor, K: Tensor, max_depth: float) -> tuple[Tensor, Te
 def frames_to_tensors(frames: FrameSet, index: Sequence[int] | slice
                       ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """rgb (B, 3, H, W) [0, 1], depth (B, H, W) m, gt_depth (B, H, W) m, K (B, 3, 3)."""
-    rgb = torch.from_numpy(frames.rgb[index]).permute(0, 3, 1, 2).float() / 255.0
-    return (rgb, torch.from_numpy(frames.depth[index]), torch.from_numpy(frames.gt_depth[index]),
-            torch.from_numpy(frames.K[index]))
+    return (rgb_to_tensor(frames.rgb[index]), torch.from_numpy(frames.depth[index]),
+            torch.from_numpy(frames.gt_depth[index]), torch.from_numpy(frames.K[index]))
 
 
 # --------------------------------------------------------------------------- state files
@@ -467,7 +466,8 @@ class FeatureSet:
 
     Attributes:
         features: (N, C, H/8, W/8) float32 [H, H'].
-        fine: (N, c1, H, W) float32 full-resolution decoder features.
+        fine: (N, c1, H, W) float32 full-resolution decoder features, or None when not
+            kept (``precompute_features(keep_fine=False)``; token-only heads ignore them).
         X0: (N, H, W, 3) float32 backbone points, metres.
         conf: (N, H, W) float32 backbone confidence >= 1.
         x_gt: (N, H, W, 3) float32 ground-truth points, metres.
@@ -475,7 +475,7 @@ class FeatureSet:
     """
 
     features: Tensor
-    fine: Tensor
+    fine: Tensor | None
     X0: Tensor
     conf: Tensor
     x_gt: Tensor
@@ -486,9 +486,13 @@ class FeatureSet:
 
 
 @torch.no_grad()
-def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int = 4
-                        ) -> FeatureSet:
-    """Run the frozen backbone once over full frames (eval mode, no augmentation)."""
+def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int = 4,
+                        keep_fine: bool = False) -> FeatureSet:
+    """Run the frozen backbone once over full frames (eval mode, no augmentation).
+
+    ``keep_fine`` keeps the full-resolution features too, for heads with ``fine_channels``
+    (about 2.5 MB per 320x240 frame, 0.9 GB for the 360 training frames).
+    """
     backbone.eval()
     parts: dict[str, list[Tensor]] = {
         k: [] for k in ("features", "fine", "X0", "conf", "x_gt", "valid")
@@ -500,8 +504,11 @@ def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int 
         x_gt, valid = gt_points(gt, K, backbone.config.max_depth)
         for k, v in (("features", out.features), ("fine", out.fine), ("X0", out.points),
                      ("conf", out.conf), ("x_gt", x_gt), ("valid", valid)):
-            parts[k].append(v)
-    return FeatureSet(**{k: torch.cat(v) for k, v in parts.items()})
+            if k != "fine" or keep_fine:
+                parts[k].append(v)
+    fine = parts.pop("fine")
+    return FeatureSet(fine=torch.cat(fine) if keep_fine else None,
+                      **{k: torch.cat(v) for k, v in parts.items()})
 
 
 # --------------------------------------------------------------------------- heads
@@ -607,7 +614,7 @@ def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
     raise UnknownNameError("head kind", kind, HEAD_KINDS)
 
 
-def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor, X0: Tensor,
+def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor | None, X0: Tensor,
               x_gt: Tensor, valid: Tensor, config: HeadTrainConfig
               ) -> tuple[Tensor, dict[str, float]]:
     """Training loss of one head family on a batch; (scalar loss, logged parts).
@@ -653,7 +660,7 @@ def _train_one(kind: str, model: nn.Module, train: FeatureSet, config: HeadTrain
             idx = torch.from_numpy(order[s * config.batch:(s + 1) * config.batch])
             fy, fx, py, px = _crop_slices(train, config, np.random.default_rng([seed, epoch, s]))
             loss, parts = head_loss(kind, model, train.features[idx][..., fy, fx],
-                                    train.fine[idx, :, py, px],
+                                    None if train.fine is None else train.fine[idx, :, py, px],
                                     train.X0[idx][:, py, px], train.x_gt[idx][:, py, px],
                                     train.valid[idx][:, py, px], config)
             opt.zero_grad(set_to_none=True)
@@ -679,7 +686,8 @@ def evaluate_head(kind: str, model: nn.Module, data: FeatureSet, config: HeadTra
         members = model.members if isinstance(model, Ensemble) else [model]
         vals = []
         for member in members:
-            loss, parts = head_loss(kind, member, data.features[idx], data.fine[idx],
+            loss, parts = head_loss(kind, member, data.features[idx],
+                                    None if data.fine is None else data.fine[idx],
                                     data.X0[idx],
                                     data.x_gt[idx], data.valid[idx], config)
             vals.append(float(loss))
@@ -707,10 +715,11 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
     torch.manual_seed(config.seed)
     model = build_head(config.kind, config.head, ensemble_k=config.ensemble_k,
                        shared_trunk=config.shared_trunk)
-    sample = train.fine[:: max(1, len(train) // 32)]
-    for module in model.modules():
-        if isinstance(module, ConvHead):
-            module.set_fine_statistics(sample)
+    if train.fine is not None:
+        sample = train.fine[:: max(1, len(train) // 32)]
+        for module in model.modules():
+            if isinstance(module, ConvHead):
+                module.set_fine_statistics(sample)
     history: dict = {"val": [], "time_s": 0.0}
     t0 = time.perf_counter()
     state_path = Path(work_dir) / f"{config.kind}_state.pt" if work_dir is not None else None
@@ -887,7 +896,9 @@ def main(argv: list[str] | None = None) -> int:
         heads = [s for s in stages if s != "backbone"]
         if heads:
             backbone = load_backbone(args.out_dir)
-            feats = {k: precompute_features(backbone, data[k]) for k in ("train", "val", "check")}
+            feats = {k: precompute_features(backbone, data[k],
+                                            keep_fine=args.head_fine_hidden > 0)
+                     for k in ("train", "val", "check")}
             for kind in heads:
                 epochs = args.head_epochs
                 if kind not in TRUST3R_KINDS and args.baseline_epochs:

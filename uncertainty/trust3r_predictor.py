@@ -32,7 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,7 @@ from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, r
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import HeadConfig, set_mc_dropout
 from uncertainty.prediction import Prediction
+from uncertainty.predictors import config_from_options
 from uncertainty.torch_dist import nig_decompose, niw_decompose
 
 logger = logging.getLogger(__name__)
@@ -295,13 +296,8 @@ class EmbeddedPredictor:
     """Frame -> Prediction with the shipped backbone and one head family (module docstring)."""
 
     def __init__(self, config: EmbeddedPredictorConfig | None = None, **options):
-        if config is not None and options:
-            raise UncertaintyError("embedded predictor: pass either config or keyword options")
-        try:
-            self.config = config or EmbeddedPredictorConfig(**options)
-        except TypeError as exc:
-            raise UncertaintyError(f"embedded predictor: {exc}") from None
-        cfg = self.config
+        self.config = cfg = config_from_options(EmbeddedPredictorConfig, config, options,
+                                                "embedded predictor")
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         self.name = "trust3r" if cfg.method == "trust3r" else f"embedded_{cfg.method}"
@@ -341,13 +337,12 @@ class EmbeddedPredictor:
 
 
 def _crop(out: MethodOutput, H: int, W: int) -> MethodOutput:
+    """Every per-pixel map of ``out`` (the ``unc`` dict's too) cropped to (H, W)."""
     def c(t):
         return None if t is None else t[:, :H, :W]
 
-    return MethodOutput(points=c(out.points), X0=c(out.X0), depth=c(out.depth),
-                        conf=c(out.conf), unc={k: c(v) for k, v in out.unc.items()},
-                        kappa=c(out.kappa), nu=c(out.nu), L=c(out.L),
-                        var_axes=c(out.var_axes), gate=c(out.gate))
+    values = {f.name: c(getattr(out, f.name)) for f in fields(out) if f.name != "unc"}
+    return MethodOutput(unc={k: c(v) for k, v in out.unc.items()}, **values)
 
 
 def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,

@@ -549,7 +549,7 @@ def _hetero(n, R, fp, fq, residual):
 
 
 _NIW = ("kappa", "nu", "L")
-_VARIANT = {"variant": "paper", "sigma_floor": 0.0}
+_NIW_OPTIONS = {"variant": "paper", "sigma_floor": 0.0}
 SCHEMES: Mapping[str, Scheme] = MappingProxyType(
     {
         s.name: s
@@ -563,11 +563,10 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
                  "use_cov": False},
                 _sensor,
             ),
-            Scheme("niw_alea", _NIW, _VARIANT, _make_niw_isotropic("aleatoric")),
-            Scheme("niw_epi", _NIW, _VARIANT, _make_niw_isotropic("epistemic")),
-            Scheme("niw_total", _NIW, _VARIANT, _make_niw_isotropic("total")),
-            Scheme("niw_full", _NIW, {"readout": "total", "variant": "paper", "sigma_floor": 0.0},
-                   _niw_full),
+            Scheme("niw_alea", _NIW, _NIW_OPTIONS, _make_niw_isotropic("aleatoric")),
+            Scheme("niw_epi", _NIW, _NIW_OPTIONS, _make_niw_isotropic("epistemic")),
+            Scheme("niw_total", _NIW, _NIW_OPTIONS, _make_niw_isotropic("total")),
+            Scheme("niw_full", _NIW, {"readout": "total", **_NIW_OPTIONS}, _niw_full),
             Scheme("student_t", _NIW, {}, _student_t, uses_residual=True),
             Scheme("hetero", (("cov", "var"),), {}, _hetero),
         )

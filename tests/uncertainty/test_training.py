@@ -151,6 +151,24 @@ def test_tiny_head_training_reduces_its_loss(kind, tiny_features):
     assert not model.training
 
 
+def test_fine_features_are_kept_only_when_asked_and_train_a_fine_head(tiny_frames):
+    from uncertainty.backbone import RGBDBackbone
+
+    torch.manual_seed(0)
+    backbone = RGBDBackbone(TINY).eval()
+    assert precompute_features(backbone, tiny_frames).fine is None
+    feats = precompute_features(backbone, tiny_frames, keep_fine=True)
+    assert feats.fine.shape == (len(tiny_frames), TINY.fine_channels, *feats.X0.shape[1:3])
+    head = HeadConfig(in_channels=TINY.feature_channels, hidden=8, num_layers=1, upsample=8,
+                      fine_channels=TINY.fine_channels, fine_hidden=4)
+    cfg = HeadTrainConfig(kind="hetero", head=head, epochs=25, batch=3, base_lr=3e-2)
+    before = evaluate_head("hetero", build_head("hetero", head), feats, cfg)
+    model, hist = train_head(train=feats, val=feats, config=cfg)
+    assert hist["val"][-1][1]["loss"] < before["loss"] - 0.02 * abs(before["loss"])
+    # The standardisation was set from the training features.
+    assert not torch.all(model.head.fine_scale == 1.0)
+
+
 def test_head_config_validation():
     head = HeadConfig(in_channels=16)
     with pytest.raises(Exception, match="unknown head kind"):
