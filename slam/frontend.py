@@ -25,7 +25,7 @@ Tangent vectors follow GTSAM: ``xi = [omega, v]``, right perturbation ``T <- T e
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -37,6 +37,10 @@ from uncertainty.errors import UnknownNameError
 from uncertainty.prediction import Prediction
 
 log = logging.getLogger(__name__)
+
+
+#: Values of ``FrontendConfig.hole_fills``.
+HOLE_FILL_MODES: tuple[str, ...] = ("mask", "use")
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,14 @@ class FrontendConfig:
     interpolate: bool = True  # bilinear keyframe lookup at the sub-pixel projection
     interp_max_jump: float = 0.05  # relative depth spread of the 4 neighbours (edge test)
     tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
+    # Shared absolute scale of every scheme's information (uncertainty.weights.
+    # information_scale): the median per-axis precision of a frame's pairs is put at
+    # info_sigma_ref^-2, so schemes differ only in relative weighting; 0 keeps each scheme's
+    # own scale.
+    info_sigma_ref: float = 0.01  # metres (uniform's sigma0; tangent_sigma is relative to it)
+    # Points a learned predictor put into sensor depth holes (valid but not measured):
+    # "mask" leaves them out of tracking and keypoint lifting, "use" keeps them.
+    hole_fills: str = "mask"
     robust: str = "huber"  # "huber" | "cauchy" | "none": IRLS on the whitened residual norm
     robust_k: float = 1.345  # in units of the robust (MAD) scale of the whitened norms
     min_depth: float = 0.3  # metres
@@ -265,6 +277,19 @@ class Tracker:
         self.sparse = SparseMatcher(self.config.orb_features)
         if self.config.scheme not in uweights.SCHEMES:  # fail early, listing valid names
             raise UnknownNameError("weighting scheme", self.config.scheme, uweights.SCHEMES)
+        if self.config.hole_fills not in HOLE_FILL_MODES:
+            raise UnknownNameError("frontend.hole_fills", self.config.hole_fills,
+                                   HOLE_FILL_MODES)
+
+    def prepare(self, pred: Prediction) -> Prediction:
+        """The prediction as tracking sees it: hole fills left out with ``hole_fills="mask"``.
+
+        Call once per frame before ``track``/``make_keyframe``; returns a new Prediction
+        (the arrays are shared, only ``valid`` is new).
+        """
+        if self.config.hole_fills == "use" or pred.measured is None:
+            return pred
+        return replace(pred, valid=pred.measured_valid)
 
     # -- keyframes -------------------------------------------------------------------------
     def make_keyframe(self, kf_id: int, frame_index: int, timestamp: float, rgb: np.ndarray,
@@ -448,6 +473,8 @@ class Tracker:
                                **dict(c.scheme_options))
         W = np.asarray(res.info, dtype=np.float64)
         good = np.asarray(res.valid, dtype=bool) & np.isfinite(W).all(axis=(1, 2))
+        if c.info_sigma_ref > 0:
+            W = W * uweights.information_scale(W, good, sigma_ref=c.info_sigma_ref)
         if c.tangent_sigma > 0:
             W = _add_tangent_covariance(W, n_i[idx], c.tangent_sigma, good)
         idx, W, r_in, p_in = idx[good], W[good], r[idx][good], p[idx][good]

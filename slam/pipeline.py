@@ -241,7 +241,7 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         # GIL) works on the next frames while this thread tracks.
         for frame in frames:
             t = time.perf_counter()
-            pred = predictor.predict(frame)
+            pred = tracker.prepare(predictor.predict(frame))
             yield frame, pred, time.perf_counter() - t
 
     source = (prefetch(predicted(frames), config.prefetch) if config.prefetch > 0

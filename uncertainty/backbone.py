@@ -104,6 +104,8 @@ class BackboneOutput:
             backbone's own 1x1 depth/confidence projection.
         conf: (B, H, W) DUSt3R confidence 1 + exp(x) >= 1.
         features: (B, 2 c8, H/8, W/8) concatenated [H, H'] for the Trust3R heads.
+        cues: (B, CUE_CHANNELS, H, W) parameter-free full-resolution cues of the input
+            (``pixel_cues``) that heads may read beside the tokens.
     """
 
     points: Tensor
@@ -114,6 +116,59 @@ class BackboneOutput:
     fine: Tensor
     conf: Tensor
     features: Tensor
+    cues: Tensor | None = None
+
+
+#: Channels of ``pixel_cues``.
+CUE_NAMES: tuple[str, ...] = ("measured", "hole_distance", "log_depth", "depth_gradient",
+                              "correction", "ray_x", "ray_y")
+CUE_CHANNELS = len(CUE_NAMES)
+#: Pixels at which ``pixel_cues``'s hole distance saturates.
+CUE_HOLE_REACH = 12
+
+
+def pixel_cues(depth_in: Tensor, z: Tensor, points: Tensor) -> Tensor:
+    """Full-resolution, parameter-free cues of where a pointmap can be trusted.
+
+    What the backbone's confidence sees at full resolution and 1/8 tokens do not: whether
+    the pixel was measured, how far it is from a depth hole (errors grow at hole borders and
+    inside fills), depth discontinuities, how much the backbone moved the measurement, and
+    the pixel's viewing ray (the axial direction of depth noise).
+
+    Args:
+        depth_in: (B, H, W) sensor depth, metres, 0 = missing.
+        z: (B, H, W) refined depth, metres (> 0).
+        points: (B, H, W, 3) refined points X0, metres (on the pixels' rays).
+
+    Returns:
+        (B, 7, H, W) float: ``CUE_NAMES`` = measured (0/1); signed hole distance in
+        [-1, 1] (+ inside measured regions, - inside holes; pixels / CUE_HOLE_REACH);
+        log z; |grad z| / z (central differences, per pixel); |z_in - z| / z where measured;
+        ray x, y (unit viewing direction).
+    """
+    depth_in = torch.nan_to_num(depth_in, nan=0.0, posinf=0.0, neginf=0.0)
+    measured = (depth_in > 0).to(z.dtype).unsqueeze(1)
+    hole = 1.0 - measured
+    # Chamfer-like distance by repeated 3x3 dilation: pixels reached after k steps are k away.
+    to_hole = torch.zeros_like(measured)
+    to_meas = torch.zeros_like(measured)
+    reach_h, reach_m = hole, measured
+    for _ in range(CUE_HOLE_REACH):
+        reach_h = F.max_pool2d(reach_h, 3, stride=1, padding=1)
+        reach_m = F.max_pool2d(reach_m, 3, stride=1, padding=1)
+        to_hole = to_hole + (1.0 - reach_h)
+        to_meas = to_meas + (1.0 - reach_m)
+    signed = (measured * (to_hole + 1.0) - hole * (to_meas + 1.0)) / (CUE_HOLE_REACH + 1.0)
+    zz = z.unsqueeze(1)
+    zp = F.pad(zz, (1, 1, 1, 1), mode="replicate")
+    gx = 0.5 * (zp[..., 1:-1, 2:] - zp[..., 1:-1, :-2])
+    gy = 0.5 * (zp[..., 2:, 1:-1] - zp[..., :-2, 1:-1])
+    grad = torch.sqrt(gx.square() + gy.square()) / zz
+    correction = measured * (depth_in.unsqueeze(1) - zz).abs() / zz
+    ray = points / points.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    ray = ray.permute(0, 3, 1, 2)
+    return torch.cat([measured, signed, torch.log(zz), grad.clamp_max(1.0),
+                      correction.clamp_max(1.0), ray[:, :1], ray[:, 1:2]], dim=1)
 
 
 def fill_depth_holes(depth: Tensor, levels: int = 7, default: float = 2.0) -> Tensor:
@@ -257,7 +312,8 @@ class RGBDBackbone(nn.Module):
         conf_logit = y[:, 1].float()
         return BackboneOutput(points=points, depth=z, conf_logit=conf_logit, enc=enc, dec=dec,
                               fine=fine, conf=1.0 + torch.exp(conf_logit.clamp_max(30.0)),
-                              features=torch.cat([enc, dec], dim=1))
+                              features=torch.cat([enc, dec], dim=1),
+                              cues=pixel_cues(depth, z.detach(), points.detach()))
 
 
 def rgb_to_tensor(rgb_u8) -> Tensor:

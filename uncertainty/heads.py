@@ -58,6 +58,32 @@ class UpsampleMode(str, Enum):
 UPSAMPLE_MODES: tuple[str, ...] = tuple(m.value for m in UpsampleMode)
 
 
+#: Values of ``HeadConfig.fine_source``.
+FINE_SOURCES: tuple[str, ...] = ("features", "cues", "both")
+
+
+def fine_input(source: str, fine: Tensor | None, cues: Tensor | None) -> Tensor | None:
+    """The full-resolution head input of ``HeadConfig.fine_source`` from a backbone output's
+    ``fine`` (B, c1, H, W) and ``cues`` (B, 7, H, W); None if a needed part is None."""
+    if source not in FINE_SOURCES:
+        raise UnknownNameError("head fine_source", source, FINE_SOURCES)
+    if source == "features":
+        return fine
+    if source == "cues":
+        return cues
+    if fine is None or cues is None:
+        return None
+    return torch.cat([fine, cues.to(fine.dtype)], dim=1)
+
+
+def head_config_of(module: nn.Module) -> HeadConfig | None:
+    """The ``HeadConfig`` of the first ``ConvHead`` inside ``module`` (None if it has none)."""
+    for m in module.modules():
+        if isinstance(m, ConvHead):
+            return m.config
+    return None
+
+
 @dataclass(frozen=True)
 class HeadConfig:
     """Shape of one light head (each head built from it owns its weights).
@@ -72,6 +98,9 @@ class HeadConfig:
         fine_channels: C of the full-resolution backbone features the head fuses; 0 reads
             the tokens only.
         fine_hidden: channels per pixel of the full-resolution fusion (with fine_channels).
+        fine_source: what the full-resolution input is (``FINE_SOURCES``): "features" the
+            backbone's full-resolution decoder features, "cues" the parameter-free
+            ``backbone.pixel_cues``, "both" the two concatenated (features first).
     """
 
     in_channels: int
@@ -82,8 +111,11 @@ class HeadConfig:
     dropout: float = 0.0
     fine_channels: int = 0
     fine_hidden: int = 8
+    fine_source: str = "features"
 
     def __post_init__(self):
+        if self.fine_source not in FINE_SOURCES:
+            raise UnknownNameError("head fine_source", self.fine_source, FINE_SOURCES)
         for name in ("in_channels", "hidden", "num_layers", "upsample", "fine_hidden"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -463,6 +495,11 @@ class Trust3RConfig:
         shared_trunk: one light head predicts the 8 NIW channels and [Delta, g] together
             (one conv stack and one full-resolution fusion instead of two); False gives each
             its own weights. The smoothing still touches only the mean path.
+        ray_basis: the head's L is the Cholesky factor of Psi in the pixel's ray basis
+            (third axis along the viewing ray X0 / |X0|), rotated to the camera frame:
+            Psi = R_ray L_ray L_ray^T R_ray^T, and the output L = chol(Psi) (camera frame,
+            lower triangular). Depth noise is axial along the ray, not along the optical
+            axis; a translation-equivariant head on tokens cannot know the ray otherwise.
     """
 
     head: HeadConfig
@@ -470,6 +507,58 @@ class Trust3RConfig:
     smoothing: bool = True
     extra_pointwise: bool = False
     shared_trunk: bool = False
+    ray_basis: bool = False
+
+
+def ray_rotation(points: Tensor) -> Tensor:
+    """(*, 3) points -> (*, 3, 3) rotations R with R e_z = points / |points|.
+
+    The minimal rotation (about e_z x d): R = I + [v]x + [v]x^2 / (1 + c), v = e_z x d,
+    c = d_z; defined for every ray with d_z > -1 (all rays in front of the camera).
+    """
+    d = points / points.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    dx, dy, dz = d.unbind(-1)
+    k = 1.0 / (1.0 + dz).clamp_min(1e-6)
+    # v = (-dy, dx, 0); [v]x^2 = v v^T - |v|^2 I.
+    r00 = 1.0 - dx * dx * k
+    r11 = 1.0 - dy * dy * k
+    r01 = -dx * dy * k
+    R = torch.stack([
+        torch.stack([r00, r01, dx], dim=-1),
+        torch.stack([r01, r11, dy], dim=-1),
+        torch.stack([-dx, -dy, dz], dim=-1),
+    ], dim=-2)
+    return R
+
+
+def cholesky3(S: Tensor, eps: float = 1e-12) -> Tensor:
+    """Closed-form lower Cholesky factor of (*, 3, 3) symmetric positive definite ``S``.
+
+    Differentiable, element-wise (no batched LAPACK call); pivots are clamped at ``eps``.
+    """
+    a00, a10, a11 = S[..., 0, 0], S[..., 1, 0], S[..., 1, 1]
+    a20, a21, a22 = S[..., 2, 0], S[..., 2, 1], S[..., 2, 2]
+    l00 = a00.clamp_min(eps).sqrt()
+    l10 = a10 / l00
+    l20 = a20 / l00
+    l11 = (a11 - l10 * l10).clamp_min(eps).sqrt()
+    l21 = (a21 - l20 * l10) / l11
+    l22 = (a22 - l20 * l20 - l21 * l21).clamp_min(eps).sqrt()
+    z = torch.zeros_like(l00)
+    return torch.stack([
+        torch.stack([l00, z, z], dim=-1),
+        torch.stack([l10, l11, z], dim=-1),
+        torch.stack([l20, l21, l22], dim=-1),
+    ], dim=-2)
+
+
+def to_camera_basis(L_ray: Tensor, points: Tensor) -> Tensor:
+    """Camera-frame lower Cholesky factor of R L_ray L_ray^T R^T, R = ``ray_rotation(points)``.
+
+    L_ray, result: (*, 3, 3) metres; points: (*, 3) metres.
+    """
+    A = ray_rotation(points) @ L_ray
+    return cholesky3(A @ A.transpose(-1, -2))
 
 
 @dataclass(frozen=True, eq=False)
@@ -527,10 +616,11 @@ class Trust3RHead(nn.Module):
         else:
             params = self.niw(features, hw, fine)
             refined = self.mean(features, X0, fine) if self.mean is not None else None
+        L = to_camera_basis(params.L, X0) if self.config.ray_basis else params.L
         if refined is None:
-            return Trust3ROutput(m=X0, kappa=params.kappa, nu=params.nu, L=params.L)
+            return Trust3ROutput(m=X0, kappa=params.kappa, nu=params.nu, L=L)
         return Trust3ROutput(
-            m=refined.m, kappa=params.kappa, nu=params.nu, L=params.L, gate=refined.gate
+            m=refined.m, kappa=params.kappa, nu=params.nu, L=L, gate=refined.gate
         )
 
 

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from uncertainty.errors import UncertaintyError
+from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import GaussianOutput, gate_tv_sum
 from uncertainty.torch_dist import (
     NIGParams,
@@ -115,6 +115,10 @@ class _PooledMean:
 # --------------------------------------------------------------------------- NIW
 
 
+#: Values of ``NIWLossConfig.evidence_scale``.
+EVIDENCE_SCALES: tuple[str, ...] = ("metric", "relative")
+
+
 @dataclass(frozen=True)
 class NIWLossConfig:
     """L = lambda_uq (L_NLL + lambda_evi L_evi) + lambda_gate_tv TV(gate) (TRUST3R.md sec. 3-4).
@@ -125,16 +129,29 @@ class NIWLossConfig:
         variant: evidence regulariser, "paper" (||x - m||^2 (kappa + nu)) or "public_code"
             (sqrt(delta_Psi) (kappa + nu)).
         lambda_gate_tv: weight of the optional gate total-variation prior (0 = off).
+        lambda_reg: weight of the base regression loss on the refined mean, the mean over
+            valid pixels of ||m - x|| / z_gt (dimensionless relative error; TRUST3R.md sec. 3:
+            the paper mixes the backbone's regression loss with L_UQ; without it the gated
+            residual has no reason to move the mean). 0 = off (the appendix form).
+        evidence_scale: "metric" uses the paper's ||x - m||^2 in m^2 (about 1e-6 of the NLL
+            at indoor ranges, so it does nothing); "relative" divides it by z_gt^2, a
+            dimensionless relative error that weighs near and far points alike. Only the
+            "paper" variant has a scale; "public_code" is already Mahalanobis.
     """
 
     lambda_uq: float = 0.05
     lambda_evi: float = 1e-3
     variant: str = Variant.PAPER.value
     lambda_gate_tv: float = 0.0
+    lambda_reg: float = 0.0
+    evidence_scale: str = "metric"
 
     def __post_init__(self):
         resolve_variant(self.variant)
-        for name in ("lambda_uq", "lambda_evi", "lambda_gate_tv"):
+        if self.evidence_scale not in EVIDENCE_SCALES:
+            raise UnknownNameError("NIWLossConfig.evidence_scale", self.evidence_scale,
+                                   EVIDENCE_SCALES)
+        for name in ("lambda_uq", "lambda_evi", "lambda_gate_tv", "lambda_reg"):
             if not getattr(self, name) >= 0:
                 raise UncertaintyError(
                     f"NIWLossConfig.{name}: must be >= 0, got {getattr(self, name)}"
@@ -152,6 +169,8 @@ class NIWLossTerms:
         gate_tv: gate TV over neighbour pairs of valid pixels, pooled over the views that
             have a gate (0 if off or none).
         n_valid: number of valid pixels over all views (int64).
+        regression: mean relative regression loss ||m - x|| / z over valid pixels, or None
+            when ``lambda_reg`` is 0.
     """
 
     total: Tensor
@@ -159,6 +178,7 @@ class NIWLossTerms:
     evidence: Tensor
     gate_tv: Tensor
     n_valid: Tensor
+    regression: Tensor | None = None
 
 
 def niw_loss_terms(
@@ -179,23 +199,33 @@ def niw_loss_terms(
     Returns:
         ``NIWLossTerms``; ``total`` is what to backpropagate.
     """
-    nll, evi, tv = _PooledMean(), _PooledMean(), _PooledMean()
+    nll, evi, tv, reg = _PooledMean(), _PooledMean(), _PooledMean(), _PooledMean()
+    relative = config.evidence_scale == "relative" and resolve_variant(
+        config.variant) is Variant.PAPER
     for p, x, v in _zip_views("niw_loss", pred, x_gt, valid):
         x = _clean_target("niw_loss", x, v, p.m)
         nll.add(niw_nll(x, p.m, p.kappa, p.nu, p.L), v)
-        evi.add(niw_evidence_regulariser(x, p.m, p.kappa, p.nu, p.L, config.variant), v)
+        z2 = x[..., 2].square().clamp_min(1e-6)
+        e = niw_evidence_regulariser(x, p.m, p.kappa, p.nu, p.L, config.variant)
+        evi.add(e / z2 if relative else e, v)
+        if config.lambda_reg > 0:
+            reg.add(safe_norm(p.m - x) / z2.sqrt(), v)
         gate = getattr(p, "gate", None)
         if config.lambda_gate_tv > 0 and gate is not None:
             tv.add_sum(*gate_tv_sum(gate, v))
     nll_mean, evi_mean = nll.mean(), evi.mean()
     total = config.lambda_uq * (nll_mean + config.lambda_evi * evi_mean)
+    reg_mean = None
+    if config.lambda_reg > 0:
+        reg_mean = reg.mean()
+        total = total + config.lambda_reg * reg_mean
     if tv.total is None:
         tv_mean = torch.zeros_like(nll_mean)
     else:
         tv_mean = tv.mean()
         total = total + config.lambda_gate_tv * tv_mean
     return NIWLossTerms(total=total, nll=nll_mean, evidence=evi_mean, gate_tv=tv_mean,
-                        n_valid=nll.count)
+                        n_valid=nll.count, regression=reg_mean)
 
 
 def niw_loss(

@@ -40,6 +40,10 @@ class Prediction:
             evidential (sensor noise model, heteroscedastic head), or None.
         var: (H, W) float32 isotropic per-coordinate variance (m^2) of a Gaussian head, or None.
         source: name of the predictor that made it.
+        measured: (H, W) bool, pixels whose point rests on a sensor depth measurement (a
+            learned predictor also predicts points in depth holes: those are ``valid`` but
+            not ``measured``), or None when the source does not say (every valid pixel
+            counts as measured).
     """
 
     points: np.ndarray
@@ -51,6 +55,7 @@ class Prediction:
     cov: np.ndarray | None = None
     var: np.ndarray | None = None
     source: str = ""
+    measured: np.ndarray | None = None
 
     def __post_init__(self):
         pts = np.asarray(self.points)
@@ -60,6 +65,10 @@ class Prediction:
         if np.asarray(self.valid).shape != hw:
             raise UncertaintyError(
                 f"Prediction.valid: expected {hw}, got {np.asarray(self.valid).shape}"
+            )
+        if self.measured is not None and np.asarray(self.measured).shape != hw:
+            raise UncertaintyError(
+                f"Prediction.measured: expected {hw}, got {np.asarray(self.measured).shape}"
             )
         for name, tail in POINT_FIELDS.items():
             value = getattr(self, name)
@@ -73,6 +82,13 @@ class Prediction:
     @property
     def shape(self) -> tuple[int, int]:
         return tuple(self.points.shape[:2])
+
+    @property
+    def measured_valid(self) -> np.ndarray:
+        """(H, W) bool: valid and resting on a sensor measurement (``valid`` if unknown)."""
+        if self.measured is None:
+            return np.asarray(self.valid)
+        return np.asarray(self.valid) & np.asarray(self.measured)
 
     @property
     def has_niw(self) -> bool:

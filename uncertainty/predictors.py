@@ -105,7 +105,7 @@ def _sensor_predict(self: SensorPredictor, frame: Frame) -> Prediction:
             cov[valid] = sensor_covariance(
                 points[valid].astype(np.float64), f=float(frame.K[0, 0]), sigma_px=cfg.sigma_px
             ).astype(np.float32)
-    return Prediction(points=points, valid=valid, cov=cov, source=self.name)
+    return Prediction(points=points, valid=valid, cov=cov, source=self.name, measured=valid)
 
 
 class NpzPredictor:
@@ -122,6 +122,8 @@ class NpzPredictor:
     - ``kappa`` (H, W), ``nu`` (H, W) and ``L`` (H, W, 3, 3) lower triangular (optional,
       all three or none: the NIW parameters of Trust3R)
     - ``cov`` (H, W, 3, 3) m^2 or ``var`` (H, W) m^2 (optional)
+    - ``measured`` (H, W) bool (optional): pixels resting on a sensor depth measurement
+      (the tracker leaves out valid points that are not, e.g. hole fills)
 
     Unknown keys are rejected so a misspelt field is not silently ignored.
     """
@@ -152,7 +154,7 @@ class NpzPredictor:
                 arrays = {k: np.asarray(data[k]) for k in data.files}
         except (OSError, ValueError, zipfile.BadZipFile) as exc:
             raise PredictorError(f"{path}: cannot read npz ({exc})") from exc
-        allowed = set(POINT_FIELDS) | {"valid"}
+        allowed = set(POINT_FIELDS) | {"valid", "measured"}
         unknown = sorted(set(arrays) - allowed)
         if unknown:
             raise PredictorError(
@@ -175,8 +177,12 @@ class NpzPredictor:
         fields = {
             k: arrays[k].astype(np.float32) for k in POINT_FIELDS if k in arrays and k != "points"
         }
+        measured = arrays.get("measured")
+        if measured is not None:
+            measured = measured.astype(bool)
         try:
-            return Prediction(points=points, valid=valid, source=self.name, **fields)
+            return Prediction(points=points, valid=valid, source=self.name, measured=measured,
+                              **fields)
         except UncertaintyError as exc:
             raise PredictorError(f"{path}: {exc}") from exc
 

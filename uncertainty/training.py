@@ -50,7 +50,13 @@ from torch import Tensor, nn
 from datasets import tum
 from datasets.camera import TUM_DEPTH_SCALE
 from datasets.errors import Trust3RError
-from uncertainty.backbone import BackboneConfig, RGBDBackbone, rgb_to_tensor, unproject_depth
+from uncertainty.backbone import (
+    CUE_CHANNELS,
+    BackboneConfig,
+    RGBDBackbone,
+    rgb_to_tensor,
+    unproject_depth,
+)
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
     UPSAMPLE_MODES,
@@ -61,6 +67,7 @@ from uncertainty.heads import (
     NIGHead,
     Trust3RConfig,
     Trust3RHead,
+    fine_input,
 )
 from uncertainty.losses import (
     NIGLossConfig,
@@ -171,6 +178,92 @@ def load_synthetic_frames(folders: Sequence[str | Path], *, max_frames: int | No
         raise TrainingError(f"no frames found in {list(map(str, folders))}")
     return FrameSet(rgb=np.stack(rgb), depth=np.stack(depth), gt_depth=np.stack(gt),
                     K=np.stack(Ks), material=np.stack(mats), names=tuple(names))
+
+
+#: Licence line of the real training data, written into the manifest.
+SEVEN_SCENES_LICENCE = ("Microsoft Research 7-Scenes, non-commercial research use only; cite "
+                        "Shotton et al., Scene Coordinate Regression Forests for Camera "
+                        "Relocalization in RGB-D Images, CVPR 2013")
+
+
+@dataclass(frozen=True)
+class RealSpec:
+    """A frame range of a real sequence with leave-window-out pseudo ground truth.
+
+    Attributes:
+        path: sequence folder (TUM or 7-Scenes layout, ``datasets.open_sequence``).
+        first, stop: frame range [first, stop) of the folder; only these frames are fused
+            and labelled, so a training range and a held-out range never share labels.
+        every: label every this-many-th frame of the range.
+        window: frames on each side of a target left out of its TSDF (the frame is never
+            its own label).
+    """
+
+    path: str
+    first: int
+    stop: int
+    every: int = 5
+    window: int = 15
+
+    @classmethod
+    def parse(cls, text: str, **options) -> RealSpec:
+        """``PATH@FIRST:STOP`` (e.g. ``.../redkitchen_first1000@0:600``)."""
+        path, sep, rng = text.rpartition("@")
+        try:
+            if not sep:
+                raise ValueError
+            first, stop = (int(v) for v in rng.split(":"))
+        except ValueError:
+            raise TrainingError(f"real data spec {text!r}: expected PATH@FIRST:STOP") from None
+        if not 0 <= first < stop:
+            raise TrainingError(f"real data spec {text!r}: need 0 <= FIRST < STOP")
+        return cls(path=path, first=first, stop=stop, **options)
+
+    @property
+    def name(self) -> str:
+        return f"{Path(self.path).name}_{self.first}-{self.stop}_every{self.every}_w{self.window}"
+
+
+def load_real_frames(spec: RealSpec, *, cache_dir: str | Path | None = None,
+                     resolution: tuple[int, int] = (320, 240),
+                     progress: Callable[[int], object] | None = None) -> FrameSet:
+    """Frames of a real range with pseudo ground-truth depth (``RealSpec``), as a FrameSet.
+
+    Labels are ``datasets.pseudo_gt.leave_window_out_depth`` renders of a TSDF fused from
+    the range's own sensor depth and poses; they are cached in ``cache_dir`` (npz) since the
+    fusion takes minutes. ``gt_depth`` is 0 where the TSDF has no surface.
+    """
+    from datasets import open_sequence
+    from datasets.pseudo_gt import leave_window_out_depth
+
+    seq = open_sequence(spec.path, first_frame=spec.first, max_frames=spec.stop - spec.first,
+                        resolution=resolution)
+    targets = list(range(0, len(seq), spec.every))
+    cache = Path(cache_dir) / f"{spec.name}_{resolution[0]}x{resolution[1]}.npz" if (
+        cache_dir is not None) else None
+    labels = None
+    if cache is not None and cache.is_file():
+        with np.load(cache) as f:
+            if list(f["targets"]) == targets:
+                labels = dict(zip(targets, f["depth"]))
+    if labels is None:
+        labels = leave_window_out_depth(seq, targets, window=spec.window, progress=progress)
+        if cache is not None:
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache.with_suffix(".tmp.npz")
+            np.savez_compressed(tmp, targets=np.asarray(targets),
+                                depth=np.stack([labels[t] for t in targets]))
+            tmp.replace(cache)
+    rgb, depth, gt, Ks, names = [], [], [], [], []
+    for t in targets:
+        frame = seq[t]
+        rgb.append(frame.rgb)
+        depth.append(np.nan_to_num(frame.depth.astype(np.float32), nan=0.0))
+        gt.append(np.asarray(labels[t], np.float32))
+        Ks.append(frame.K.astype(np.float32))
+        names.append(f"{Path(spec.path).name}/{spec.first + t}")
+    return FrameSet(rgb=np.stack(rgb), depth=np.stack(depth), gt_depth=np.stack(gt),
+                    K=np.stack(Ks), material=None, names=tuple(names))
 
 
 @dataclass(frozen=True)
@@ -487,11 +580,12 @@ class FeatureSet:
 
 @torch.no_grad()
 def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int = 4,
-                        keep_fine: bool = False) -> FeatureSet:
+                        keep_fine: bool = False, fine_source: str = "features") -> FeatureSet:
     """Run the frozen backbone once over full frames (eval mode, no augmentation).
 
-    ``keep_fine`` keeps the full-resolution features too, for heads with ``fine_channels``
-    (about 2.5 MB per 320x240 frame, 0.9 GB for the 360 training frames).
+    ``keep_fine`` keeps the full-resolution head input too, for heads with ``fine_channels``:
+    ``fine_source`` as ``HeadConfig.fine_source`` ("features": the backbone's decoder
+    features, about 2.5 MB per 320x240 frame; "cues": ``backbone.pixel_cues``; "both").
     """
     backbone.eval()
     parts: dict[str, list[Tensor]] = {
@@ -502,13 +596,26 @@ def precompute_features(backbone: RGBDBackbone, frames: FrameSet, *, batch: int 
         rgb, depth, gt, K = frames_to_tensors(frames, idx)
         out = backbone(rgb, depth, K)
         x_gt, valid = gt_points(gt, K, backbone.config.max_depth)
-        for k, v in (("features", out.features), ("fine", out.fine), ("X0", out.points),
+        fine = fine_input(fine_source, out.fine, out.cues) if keep_fine else None
+        for k, v in (("features", out.features), ("fine", fine), ("X0", out.points),
                      ("conf", out.conf), ("x_gt", x_gt), ("valid", valid)):
             if k != "fine" or keep_fine:
                 parts[k].append(v)
     fine = parts.pop("fine")
     return FeatureSet(fine=torch.cat(fine) if keep_fine else None,
                       **{k: torch.cat(v) for k, v in parts.items()})
+
+
+def concat_features(sets: Sequence[FeatureSet]) -> FeatureSet:
+    """One ``FeatureSet`` of several (same resolution; all or none keep ``fine``)."""
+    sets = [s for s in sets if len(s)]
+    if not sets:
+        raise TrainingError("concat_features: no frames")
+    if len({s.fine is None for s in sets}) != 1:
+        raise TrainingError("concat_features: some sets keep fine features, others not")
+    fine = None if sets[0].fine is None else torch.cat([s.fine for s in sets])
+    return FeatureSet(fine=fine, **{k: torch.cat([getattr(s, k) for s in sets])
+                                    for k in ("features", "X0", "conf", "x_gt", "valid")})
 
 
 # --------------------------------------------------------------------------- heads
@@ -562,6 +669,7 @@ class HeadTrainConfig:
             ``head.upsample``), the analogue of the paper's random crops; None: full frames.
         shared_trunk: trust3r only, one light head for the NIW and the mean outputs
             (``Trust3RConfig.shared_trunk``).
+        ray_basis: trust3r only, Psi in the pixel's ray basis (``Trust3RConfig.ray_basis``).
     """
 
     kind: str
@@ -578,6 +686,7 @@ class HeadTrainConfig:
     val_every: int = 5
     crop_cells: tuple[int, int] | None = (12, 16)
     shared_trunk: bool = False
+    ray_basis: bool = False
 
     def __post_init__(self):
         if self.kind not in HEAD_KINDS:
@@ -594,15 +703,16 @@ class HeadTrainConfig:
 
 
 def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
-               shared_trunk: bool = False) -> nn.Module:
+               shared_trunk: bool = False, ray_basis: bool = False) -> nn.Module:
     """An untrained head module of family ``kind`` (see ``HEAD_KINDS``).
 
-    ``shared_trunk``: trust3r only, one light head for the NIW and mean outputs
-    (``Trust3RConfig.shared_trunk``). ``trust3r_x0`` is the NIW head alone (m = X0).
+    ``shared_trunk``, ``ray_basis``: trust3r only (``Trust3RConfig``): one light head for the
+    NIW and mean outputs; Psi predicted in the pixel's ray basis. ``trust3r_x0`` is the NIW
+    head alone (m = X0).
     """
     if kind in TRUST3R_KINDS:
         return Trust3RHead(Trust3RConfig(head, gated_residual=kind == "trust3r",
-                                         shared_trunk=shared_trunk))
+                                         shared_trunk=shared_trunk, ray_basis=ray_basis))
     if kind == "hetero":
         return HeteroHead(head)
     if kind == "mc_dropout":
@@ -625,8 +735,10 @@ def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor | None
     """
     if kind in TRUST3R_KINDS:
         terms = niw_loss_terms(model(features, X0, fine), x_gt, valid, config.niw_loss)
-        return terms.total, {"nll": float(terms.nll.detach()),
-                             "evidence": float(terms.evidence.detach())}
+        parts = {"nll": float(terms.nll.detach()), "evidence": float(terms.evidence.detach())}
+        if terms.regression is not None:
+            parts["regression"] = float(terms.regression.detach())
+        return terms.total, parts
     if kind == "nig":
         loss = nig_loss(model(features, X0, fine), x_gt, valid, config.nig_loss)
         return loss, {}
@@ -714,7 +826,7 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
         raise TrainingError("train_head: empty training set")
     torch.manual_seed(config.seed)
     model = build_head(config.kind, config.head, ensemble_k=config.ensemble_k,
-                       shared_trunk=config.shared_trunk)
+                       shared_trunk=config.shared_trunk, ray_basis=config.ray_basis)
     if train.fine is not None:
         sample = train.fine[:: max(1, len(train) // 32)]
         for module in model.modules():
@@ -812,15 +924,16 @@ def save_model(out_dir: str | Path, name: str, model: nn.Module, *, kind: str, c
 
 
 def default_head_config(kind: str, in_channels: int, fine_channels: int = 0, *,
-                        fine_hidden: int = 8, upsample_mode: str = "pixel_shuffle"
-                        ) -> HeadConfig:
+                        fine_hidden: int = 8, upsample_mode: str = "pixel_shuffle",
+                        fine_source: str = "features") -> HeadConfig:
     """The shipped head shapes: light 3x3 stack at 1/8 on the tokens, pixel shuffle x8
     (MC dropout p 0.1); ``fine_channels`` > 0 adds the full-resolution per-pixel MLP on the
     backbone's fine features (an ablation)."""
     return HeadConfig(in_channels=in_channels, hidden=32, num_layers=2, upsample=8,
                       upsample_mode=upsample_mode,
                       dropout=0.1 if kind == "mc_dropout" else 0.0,
-                      fine_channels=fine_channels, fine_hidden=fine_hidden)
+                      fine_channels=fine_channels, fine_hidden=fine_hidden,
+                      fine_source=fine_source)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -854,7 +967,30 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--niw-regulariser", default=NIWLossConfig.variant,
                    choices=("paper", "public_code"),
                    help="trust3r evidence regulariser form (%(default)s)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lambda-reg", type=float, default=NIWLossConfig.lambda_reg,
+                   help="trust3r: weight of the relative regression loss on the refined mean "
+                        "(%(default)g: off, the appendix form)")
+    p.add_argument("--evidence-scale", default=NIWLossConfig.evidence_scale,
+                   choices=("metric", "relative"),
+                   help="trust3r: paper regulariser in m^2 or relative to z^2 (%(default)s)")
+    p.add_argument("--ray-basis", action="store_true",
+                   help="trust3r: predict Psi in the pixel's ray basis")
+    p.add_argument("--fine-source", default="features", choices=("features", "cues", "both"),
+                   help="full-resolution input of every head with --head-fine-hidden > 0 "
+                        "(%(default)s)")
+    p.add_argument("--real-train", action="append", default=[], metavar="PATH@FIRST:STOP",
+                   help="real training range with leave-window-out pseudo ground truth "
+                        "(repeatable; e.g. the 7-Scenes folder @0:600)")
+    p.add_argument("--real-val", action="append", default=[], metavar="PATH@FIRST:STOP",
+                   help="real validation range (inside the training range, never test data)")
+    p.add_argument("--real-every", type=int, default=RealSpec.every,
+                   help="label every N-th real frame (%(default)s)")
+    p.add_argument("--real-window", type=int, default=RealSpec.window,
+                   help="frames each side left out of a label's TSDF (%(default)s)")
+    p.add_argument("--label-cache", default="cache/real_labels",
+                   help="cache of the real pseudo ground truth")
+    p.add_argument("--seed", type=int, default=0,
+                   help="training seed; heads of seed k > 0 are saved as <kind>_seed<k>")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     return p.parse_args(argv)
 
@@ -862,7 +998,7 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
-    from uncertainty.trust3r_predictor import load_backbone
+    from uncertainty.trust3r_predictor import checkpoint_name, load_backbone
 
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -881,6 +1017,20 @@ def main(argv: list[str] | None = None) -> int:
             data[split] = load_synthetic_frames(folders)
         data_info = {"train": dataclasses.asdict(TRAIN_DATA), "val": dataclasses.asdict(VAL_DATA),
                      "check": dataclasses.asdict(CHECK_DATA), "test": dataclasses.asdict(TEST_DATA)}
+        real: dict[str, list[FrameSet]] = {"train": [], "val": []}
+        for split, texts in (("train", args.real_train), ("val", args.real_val)):
+            for text in texts:
+                spec = RealSpec.parse(text, every=args.real_every, window=args.real_window)
+                with tqdm(desc=f"labels {spec.name}", unit="frame", leave=False) as bar:
+                    real[split].append(load_real_frames(spec, cache_dir=args.label_cache,
+                                                        progress=bar.update))
+                data_info.setdefault(f"real_{split}", []).append(
+                    {**dataclasses.asdict(spec), "path": Path(spec.path).name,
+                     "frames": len(real[split][-1]),
+                     "labels": "leave-window-out TSDF pseudo ground truth "
+                               "(datasets.pseudo_gt.leave_window_out_depth)",
+                     "licence": SEVEN_SCENES_LICENCE if "7scenes" in spec.path
+                     or "redkitchen" in spec.path else "see the data set's licence"})
         work = Path(args.work_dir)
         if "backbone" in stages:
             cfg = BackboneTrainConfig(steps=args.backbone_steps, seed=args.seed)
@@ -896,25 +1046,39 @@ def main(argv: list[str] | None = None) -> int:
         heads = [s for s in stages if s != "backbone"]
         if heads:
             backbone = load_backbone(args.out_dir)
-            feats = {k: precompute_features(backbone, data[k],
-                                            keep_fine=args.head_fine_hidden > 0)
+            keep = {"keep_fine": args.head_fine_hidden > 0, "fine_source": args.fine_source}
+            feats = {k: precompute_features(backbone, data[k], **keep)
                      for k in ("train", "val", "check")}
+            for k in ("train", "val"):
+                if real[k]:
+                    feats[k] = concat_features([feats[k]] + [
+                        precompute_features(backbone, f, **keep) for f in real[k]])
             for kind in heads:
                 epochs = args.head_epochs
                 if kind not in TRUST3R_KINDS and args.baseline_epochs:
                     epochs = args.baseline_epochs
                 if kind == "ensemble" and args.ensemble_epochs:
                     epochs = args.ensemble_epochs
-                fine = backbone.config.fine_channels if args.head_fine_hidden > 0 else 0
+                fine = 0
+                if args.head_fine_hidden > 0:
+                    fine = {"features": backbone.config.fine_channels, "cues": CUE_CHANNELS,
+                            "both": backbone.config.fine_channels + CUE_CHANNELS
+                            }[args.fine_source]
                 head = default_head_config(kind, backbone.config.feature_channels, fine,
                                            fine_hidden=args.head_fine_hidden or 8,
-                                           upsample_mode=args.head_upsample)
+                                           upsample_mode=args.head_upsample,
+                                           fine_source=args.fine_source)
                 cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
                                       base_lr=args.head_lr, head=head,
                                       shared_trunk=kind in TRUST3R_KINDS
                                       and args.trust3r_trunk == "shared",
-                                      niw_loss=NIWLossConfig(lambda_evi=args.lambda_evi,
-                                                             variant=args.niw_regulariser))
+                                      ray_basis=kind in TRUST3R_KINDS and args.ray_basis,
+                                      niw_loss=NIWLossConfig(
+                                          lambda_evi=args.lambda_evi,
+                                          variant=args.niw_regulariser,
+                                          lambda_reg=args.lambda_reg if kind == "trust3r"
+                                          else 0.0,
+                                          evidence_scale=args.evidence_scale))
                 steps = epochs * math.ceil(len(feats["train"]) / cfg.batch) * (
                     cfg.ensemble_k if kind == "ensemble" else 1)
                 with tqdm(total=steps, desc=kind, unit="step") as bar:
@@ -924,8 +1088,8 @@ def main(argv: list[str] | None = None) -> int:
                     model, hist = train_head(train=feats["train"], val=feats["val"],
                                              config=cfg, work_dir=work, progress=progress)
                 check = evaluate_head(kind, model, feats["check"], cfg)
-                save_model(args.out_dir, kind, model, kind=kind, config=cfg, history=hist,
-                           data=data_info, check_metrics=check)
+                save_model(args.out_dir, checkpoint_name(kind, args.seed), model, kind=kind,
+                           config=cfg, history=hist, data=data_info, check_metrics=check)
     except Trust3RError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

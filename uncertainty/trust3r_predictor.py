@@ -43,7 +43,7 @@ from torch import Tensor, nn
 from datasets.frame import Frame
 from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, rgb_to_tensor
 from uncertainty.errors import UncertaintyError, UnknownNameError
-from uncertainty.heads import HeadConfig, set_mc_dropout
+from uncertainty.heads import HeadConfig, fine_input, head_config_of, set_mc_dropout
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import config_from_options
 from uncertainty.torch_dist import nig_decompose, niw_decompose
@@ -142,14 +142,22 @@ def load_backbone(checkpoint_dir: str | Path | None = None) -> RGBDBackbone:
     return model.eval()
 
 
-def load_head(kind: str, checkpoint_dir: str | Path | None = None) -> tuple[nn.Module, dict]:
-    """A shipped head of family ``kind`` in eval mode and its manifest entry."""
+def checkpoint_name(kind: str, seed: int = 0) -> str:
+    """Manifest name of head family ``kind`` trained with head seed ``seed``."""
+    return kind if seed == 0 else f"{kind}_seed{seed}"
+
+
+def load_head(kind: str, checkpoint_dir: str | Path | None = None, *, seed: int = 0
+              ) -> tuple[nn.Module, dict]:
+    """A shipped head of family ``kind`` (head-training ``seed``) in eval mode and its
+    manifest entry."""
     from uncertainty.training import build_head
 
-    state, entry = load_verified_state(kind, checkpoint_dir)
+    state, entry = load_verified_state(checkpoint_name(kind, seed), checkpoint_dir)
     cfg = entry["config"]
     model = build_head(kind, HeadConfig(**cfg["head"]), ensemble_k=int(cfg["ensemble_k"]),
-                       shared_trunk=bool(cfg.get("shared_trunk", False)))
+                       shared_trunk=bool(cfg.get("shared_trunk", False)),
+                       ray_basis=bool(cfg.get("ray_basis", False)))
     model.load_state_dict(state)
     for p in model.parameters():
         p.requires_grad_(False)
@@ -215,7 +223,10 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
     if method not in METHODS:
         raise UnknownNameError("embedded method", method, METHODS)
     X0 = backbone_out.points.float()
-    feats, fine = backbone_out.features, backbone_out.fine
+    feats = backbone_out.features
+    head_config = head_config_of(head) if head is not None else None
+    fine = None if head_config is None else fine_input(head_config.fine_source,
+                                                       backbone_out.fine, backbone_out.cues)
     conf = backbone_out.conf
     common = {"X0": X0, "depth": backbone_out.depth.float(), "conf": conf}
     if method == "backbone":
@@ -272,6 +283,8 @@ class EmbeddedPredictorConfig:
         mc_samples: MC dropout passes T.
         min_depth, max_depth: metres; pixels whose predicted depth is outside are invalid.
         threads: torch intra-op threads to set at construction (None: leave as is).
+        seed: head-training seed of the checkpoint (``checkpoint_name``): several seeds of
+            a head family are shipped so comparisons can average over training noise.
     """
 
     method: str = "trust3r"
@@ -282,8 +295,12 @@ class EmbeddedPredictorConfig:
     min_depth: float = 0.3
     max_depth: float = 6.0
     threads: int | None = None
+    seed: int = 0
 
     def __post_init__(self):
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise UncertaintyError(f"EmbeddedPredictorConfig.seed: must be an int >= 0, got "
+                                   f"{self.seed!r}")
         if self.method not in METHODS:
             raise UnknownNameError("embedded method", self.method, METHODS)
         if self.mc_samples < 1 or not 0 <= self.min_depth < self.max_depth:
@@ -301,9 +318,11 @@ class EmbeddedPredictor:
         if cfg.threads is not None:
             torch.set_num_threads(int(cfg.threads))
         self.name = "trust3r" if cfg.method == "trust3r" else f"embedded_{cfg.method}"
+        if cfg.seed:
+            self.name += f"_seed{cfg.seed}"
         self.backbone = load_backbone(cfg.checkpoint_dir)
-        self.head = None if cfg.method == "backbone" else load_head(cfg.method,
-                                                                     cfg.checkpoint_dir)[0]
+        self.head = None if cfg.method == "backbone" else load_head(
+            cfg.method, cfg.checkpoint_dir, seed=cfg.seed)[0]
         self.stride = self.backbone.config.stride
 
     @torch.inference_mode()
@@ -333,7 +352,8 @@ class EmbeddedPredictor:
         depth = torch.from_numpy(np.nan_to_num(np.asarray(frame.depth, np.float32), nan=0.0))
         K = torch.from_numpy(np.asarray(frame.K, np.float32))
         out = self.forward(rgb, depth[None], K[None])
-        return to_prediction(out, 0, self.config, source=self.name)
+        measured = (depth > 0).numpy()
+        return to_prediction(out, 0, self.config, source=self.name, measured=measured)
 
 
 def _crop(out: MethodOutput, H: int, W: int) -> MethodOutput:
@@ -346,8 +366,12 @@ def _crop(out: MethodOutput, H: int, W: int) -> MethodOutput:
 
 
 def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
-                  source: str) -> Prediction:
-    """Batch element ``b`` of a ``MethodOutput`` as a numpy ``Prediction``."""
+                  source: str, measured: np.ndarray | None = None) -> Prediction:
+    """Batch element ``b`` of a ``MethodOutput`` as a numpy ``Prediction``.
+
+    ``measured``: (H, W) bool, pixels with a sensor depth (the backbone fills the holes; its
+    points there are valid but not measured).
+    """
     def np32(t):
         return None if t is None else t[b].detach().float().cpu().numpy().astype(np.float32)
 
@@ -366,7 +390,7 @@ def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
         idx = np.arange(3)
         cov[..., idx, idx] = var
         fields["cov"] = cov
-    return Prediction(points=points, valid=valid, source=source, **fields)
+    return Prediction(points=points, valid=valid, source=source, measured=measured, **fields)
 
 
 def _factory(method: str):

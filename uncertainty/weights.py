@@ -299,6 +299,45 @@ def _reference_weight(w: np.ndarray, mode: str, valid: np.ndarray | None) -> flo
     return float({"mean": np.mean, "max": np.max, "median": np.median}[mode](w[use]))
 
 
+def information_scale(info: np.ndarray, valid: np.ndarray | None = None, *,
+                      sigma_ref: float) -> float:
+    """Scalar s that puts a set of 3x3 informations on a shared absolute scale.
+
+    Schemes differ wildly in absolute scale (a confidence has no unit; NIW readouts of one
+    model can be 3x apart), and any fixed covariance added to theirs (association noise,
+    a loop prior) then weighs differently per scheme. ``s info`` has a median geometric-mean
+    per-axis precision ``det(s info)^(1/3)`` of exactly ``sigma_ref^-2``: the scheme keeps
+    its relative weighting between points (and between axes), its absolute level is the
+    shared, documented choice ``sigma_ref``. The determinant's cube root is orientation-free
+    and scale-equivariant, so an anisotropic (ray-aligned) information is not judged by its
+    largest axis as the trace would.
+
+    Args:
+        info: (N, 3, 3) symmetric positive semi-definite, m^-2.
+        valid: (N,) bool, rows to use (default: every row with det > 0).
+        sigma_ref: metres > 0, the reference per-axis standard deviation.
+
+    Returns:
+        s > 0 (m^2 m^-2, dimensionless); 1.0 when no row qualifies.
+    """
+    if not np.isfinite(sigma_ref) or sigma_ref <= 0:
+        raise UncertaintyError(f"information_scale: sigma_ref must be > 0 m, got {sigma_ref!r}")
+    info = np.asarray(info, dtype=np.float64)
+    if info.ndim != 3 or info.shape[1:] != (3, 3):
+        raise UncertaintyError(f"information_scale: info must be (N, 3, 3), got {info.shape}")
+    a = info
+    det = (a[:, 0, 0] * (a[:, 1, 1] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 1])
+           - a[:, 0, 1] * (a[:, 1, 0] * a[:, 2, 2] - a[:, 1, 2] * a[:, 2, 0])
+           + a[:, 0, 2] * (a[:, 1, 0] * a[:, 2, 1] - a[:, 1, 1] * a[:, 2, 0]))
+    use = np.isfinite(det) & (det > 0)
+    if valid is not None:
+        use &= np.asarray(valid, dtype=bool)
+    if not use.any():
+        return 1.0
+    level = float(np.median(np.cbrt(det[use])))
+    return 1.0 / (sigma_ref**2 * level)
+
+
 # --------------------------------------------------------------------------- sensor model
 
 

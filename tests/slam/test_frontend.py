@@ -147,3 +147,36 @@ def test_points_rejected_by_the_scheme_leave_consistent_correspondences(syntheti
     r = transform(res.T_i_j, corr.p_j) - corr.q_i
     assert np.sqrt(np.mean(np.sum(r**2, axis=1))) < 0.02
     assert pose_distance(T_gt, res.T_i_j)[0] < 5e-3
+
+
+def test_hole_fills_are_masked_for_tracking_unless_asked_for():
+    H, W = 6, 8
+    pts = np.ones((H, W, 3), np.float32)
+    valid = np.ones((H, W), bool)
+    measured = valid.copy()
+    measured[2:4, 2:5] = False  # hole-filled pixels: predicted, not measured
+    pred = Prediction(points=pts, valid=valid, measured=measured)
+    masked = Tracker(FrontendConfig()).prepare(pred)
+    assert np.array_equal(masked.valid, measured) and masked.points is pred.points
+    assert Tracker(FrontendConfig(hole_fills="use")).prepare(pred) is pred
+    # A source that does not say what it measured is used as it is.
+    plain = Prediction(points=pts, valid=valid)
+    assert Tracker(FrontendConfig()).prepare(plain) is plain
+    with pytest.raises(UnknownNameError, match="hole_fills"):
+        Tracker(FrontendConfig(hole_fills="fill"))
+
+
+def test_information_is_normalised_to_the_shared_scale(synthetic_clean):
+    """Schemes that differ only by a constant factor track identically: only the relative
+    weighting of a scheme reaches the solver (and the backend)."""
+    a, b, T_gt = _pair_setup(synthetic_clean, 2)
+    sensor = make_predictor("sensor")
+    pa, pb = sensor.predict(a), sensor.predict(b)
+    out = {}
+    for sigma0 in (0.002, 0.05):
+        tracker = Tracker(FrontendConfig(scheme="uniform", sparse="off",
+                                         scheme_options=(("sigma0", sigma0),)))
+        kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pa, a.K)
+        out[sigma0] = tracker.track(kf, pb, b.rgb, np.eye(4))
+    np.testing.assert_allclose(out[0.002].T_i_j, out[0.05].T_i_j, atol=1e-12)
+    np.testing.assert_allclose(out[0.002].info, out[0.05].info, rtol=1e-9)

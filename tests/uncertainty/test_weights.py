@@ -364,3 +364,25 @@ def test_numpy_only_modules_do_not_import_torch_or_gtsam():
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_information_scale_puts_the_median_per_axis_precision_at_the_reference():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(101, 3, 3))
+    info = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    info *= 1e4 * rng.uniform(0.5, 2.0, size=(101, 1, 1))
+    s = W.information_scale(info, sigma_ref=0.01)
+    level = np.median(np.cbrt(np.linalg.det(s * info)))
+    assert level == pytest.approx(1e4, rel=1e-9)
+    # Scale-equivariant: any prior scale of the scheme is removed exactly.
+    assert W.information_scale(7.0 * info, sigma_ref=0.01) == pytest.approx(s / 7.0)
+    # Rows outside ``valid`` (or singular) do not count; no usable row leaves info as is.
+    valid = np.zeros(101, bool)
+    valid[:5] = True
+    s5 = W.information_scale(info, valid, sigma_ref=0.01)
+    assert np.median(np.cbrt(np.linalg.det(s5 * info[:5]))) == pytest.approx(1e4)
+    assert W.information_scale(np.zeros((4, 3, 3)), sigma_ref=0.01) == 1.0
+    with pytest.raises(UncertaintyError, match="sigma_ref"):
+        W.information_scale(info, sigma_ref=0.0)
+    with pytest.raises(UncertaintyError, match=r"\(N, 3, 3\)"):
+        W.information_scale(np.eye(3), sigma_ref=0.01)
