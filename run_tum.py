@@ -1,8 +1,8 @@
 #!/usr/bin/env python
-"""Uncertainty-weighted RGB-D SLAM on a TUM sequence: one run per weighting scheme.
+"""Uncertainty-weighted RGB-D SLAM on a TUM or 7-Scenes sequence: one run per weighting scheme.
 
     python run_tum.py SEQUENCE [--predictor NAME] [--schemes a,b,...] [--out DIR]
-                      [--max-frames N] [--stride K] [--config FILE]
+                      [--first-frame N] [--max-frames N] [--stride K] [--config FILE]
 
 With no SEQUENCE, a synthetic TUM-style sequence is generated (or reused from the cache)
 and the full comparison runs on it. Writes DIR/<scheme>/trajectory.txt, DIR/results.json,
@@ -26,7 +26,8 @@ log = logging.getLogger("run_tum")
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("sequence", nargs="?", help="TUM sequence folder (default: synthetic)")
+    p.add_argument("sequence", nargs="?",
+                   help="TUM or 7-Scenes sequence folder (default: synthetic)")
     p.add_argument("--predictor", default="trust3r",
                    help="prediction source: trust3r (the embedded Trust3R predictor, default), "
                         "sensor (measured depth + Kinect noise model), npz, or another "
@@ -37,6 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", help="output folder (default: outputs/<sequence name>)")
     p.add_argument("--max-frames", type=int, help="use at most N frames (after --stride)")
     p.add_argument("--stride", type=int, default=1, help="use every K-th frame")
+    p.add_argument("--first-frame", type=int, default=0,
+                   help="index of the first frame used (before --stride), e.g. 700")
     p.add_argument("--config", help="YAML/JSON pipeline configuration (unknown keys rejected)")
     p.add_argument("--resolution", default="320x240",
                    help="tracking resolution WxH (frames are resized; K adjusted)")
@@ -102,7 +105,7 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
-    from datasets.tum import TumSequence
+    from datasets.sequence import open_sequence
     from slam.config import load_config
     from slam.experiment import compatible_schemes, run_comparison
     from slam.pipeline import PipelineConfig
@@ -117,9 +120,10 @@ def _run(args) -> int:
         from slam.errors import SlamError
 
         raise SlamError(f"--stride must be >= 1, got {args.stride}")
-    sequence = TumSequence(seq_path, intrinsics=args.intrinsics, undistort=not args.no_undistort,
-                           resize=_resolution(args.resolution), max_frames=args.max_frames,
-                           stride=args.stride)
+    sequence = open_sequence(seq_path, intrinsics=args.intrinsics,
+                             undistort=not args.no_undistort, resize=_resolution(args.resolution),
+                             max_frames=args.max_frames, stride=args.stride,
+                             first_frame=args.first_frame)
     options = {"folder": args.npz_dir} if args.predictor == "npz" else {}
     predictor = make_predictor(args.predictor, **options)
     config = PipelineConfig()

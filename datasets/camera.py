@@ -94,6 +94,11 @@ class CameraIntrinsics:
         )
 
     @property
+    def width_height(self) -> tuple[int, int]:
+        """(width, height) in pixels, the order OpenCV's ``dsize`` and ``resize=`` use."""
+        return self.width, self.height
+
+    @property
     def has_distortion(self) -> bool:
         return any(d != 0.0 for d in self.dist)
 

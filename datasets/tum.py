@@ -493,6 +493,170 @@ def interpolate_poses(
 # --------------------------------------------------------------------------- sequence
 
 
+def check_selection(*, first_frame: int, stride: int, max_frames: int | None) -> None:
+    """Check the frame-selection options shared by the sequence readers.
+
+    Raises:
+        DatasetError: ``first_frame`` < 0, ``stride`` < 1 or ``max_frames`` < 0.
+    """
+    for name, value in (("first_frame", first_frame), ("stride", stride)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise DatasetError(f"{name} must be an integer, got {value!r}")
+    if int(first_frame) < 0:
+        raise DatasetError(f"first_frame must be >= 0, got {first_frame}")
+    if int(stride) < 1:
+        raise DatasetError(f"stride must be >= 1, got {stride}")
+    if max_frames is not None and int(max_frames) < 0:
+        raise DatasetError(f"max_frames must be >= 0 or None, got {max_frames}")
+
+
+def select_frames(
+    count: int, *, first_frame: int = 0, stride: int = 1, max_frames: int | None = None,
+    what: str = "sequence",
+) -> np.ndarray:
+    """Positions ``[first_frame::stride][:max_frames]`` of ``count`` frames.
+
+    ``first_frame`` counts frames before the stride, so ``first_frame=700, stride=2``
+    gives 700, 702, ...
+
+    Returns:
+        (P,) int64 positions into the full, time-ordered frame list.
+
+    Raises:
+        DatasetError: bad options, or ``first_frame`` is not one of the ``count`` frames.
+    """
+    check_selection(first_frame=first_frame, stride=stride, max_frames=max_frames)
+    if int(first_frame) >= count:
+        raise DatasetError(
+            f"{what}: first_frame {first_frame} is past the last frame "
+            f"(the sequence has {count} frames, 0..{count - 1})"
+        )
+    positions = np.arange(int(first_frame), count, int(stride), dtype=np.int64)
+    return positions if max_frames is None else positions[: int(max_frames)]
+
+
+def check_frame_index(index, count: int) -> int:
+    """``index`` (negative counts from the end) as a position in ``range(count)``."""
+    if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
+        raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
+    k = int(index) + count if index < 0 else int(index)
+    if not 0 <= k < count:
+        raise IndexError(f"frame index {index} out of range for {count} frames")
+    return k
+
+
+def read_image(
+    path: Path, *, channels: int, dtype, what: str, size: tuple[int, int], hint: str = ""
+) -> np.ndarray:
+    """Read an image file unchanged (OpenCV: colour comes as BGR) and check it.
+
+    Args:
+        path: image file (PNG, JPEG, ...).
+        channels: expected channel count (1 or 3).
+        dtype: expected numpy dtype (``np.uint8`` colour, ``np.uint16`` depth).
+        what: "rgb" or "depth", for messages.
+        size: expected (width, height) in pixels.
+        hint: appended to the dtype message (e.g. the format's depth encoding).
+
+    Raises:
+        DatasetFileNotFoundError: no such file. ImageError: undecodable, or the wrong
+            channels, dtype or size (the message names the file).
+    """
+    if not path.is_file():
+        raise DatasetFileNotFoundError(f"{what} image not found: {path}")
+    try:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise ImageError(f"{path}: cannot decode {what} image: {exc}") from None
+    if image is None:
+        raise ImageError(f"{path}: cannot decode {what} image (corrupt or not an image)")
+    got_channels = 1 if image.ndim == 2 else image.shape[2]
+    if got_channels != channels:
+        raise ImageError(
+            f"{path}: {what} image must have {channels} channel(s), got {got_channels}"
+        )
+    if image.dtype != dtype:
+        raise ImageError(
+            f"{path}: {what} image must be {np.dtype(dtype).name}, got {image.dtype.name}"
+            + (f" ({hint})" if hint else "")
+        )
+    h, w = image.shape[:2]
+    if (w, h) != tuple(size):
+        raise ImageError(f"{path}: {what} image is {w}x{h}, camera expects {size[0]}x{size[1]}")
+    return image
+
+
+class ImageReader:
+    """Reads one camera's colour and depth images and brings them to the output camera.
+
+    ``undistort`` remaps to the same pinhole K (rgb bilinear, depth nearest; pixels that
+    fall outside the source become 0); ``resize=(width, height)`` then resizes (rgb
+    INTER_AREA, depth nearest) and scales K (see ``CameraIntrinsics.scaled``). Shared by
+    ``TumSequence`` and ``datasets.seven_scenes.SevenScenesSequence``.
+
+    Attributes:
+        raw_camera: intrinsics of the image files (distorted, full size).
+        camera: intrinsics of the returned images.
+    """
+
+    def __init__(
+        self,
+        raw_camera: CameraIntrinsics,
+        *,
+        undistort: bool = False,
+        resize: tuple[int, int] | None = None,
+        invalid_depth: tuple[int, ...] = (),
+        depth_hint: str = "",
+    ):
+        """``invalid_depth``: raw depth values that mean missing besides 0 (7-Scenes
+        writes 65535); ``depth_hint``: the format's depth encoding, for messages."""
+        self.raw_camera = raw_camera
+        self.undistort = bool(undistort)
+        camera = raw_camera.undistorted() if self.undistort else raw_camera
+        self._resize = None
+        if resize is not None:
+            w, h = (int(x) for x in resize)
+            if (w, h) != (camera.width, camera.height):
+                self._resize = (w, h)
+                camera = camera.scaled(w, h)
+        self.camera: CameraIntrinsics = camera
+        self._invalid = tuple(int(v) for v in invalid_depth)
+        self._depth_hint = depth_hint
+        self._maps = None
+        if self.undistort and raw_camera.has_distortion:
+            raw = raw_camera
+            # Computed once; float maps keep sub-pixel accuracy (CV_16SC2 rounds to 1/32 px).
+            self._maps = cv2.initUndistortRectifyMap(
+                raw.K, np.asarray(raw.dist), None, raw.K, (raw.width, raw.height), cv2.CV_32FC1
+            )
+
+    def read(self, rgb_path: Path, depth_path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+        """Read one rgb/depth pair.
+
+        Returns:
+            rgb: (H, W, 3) uint8, RGB order, of ``camera``'s size.
+            depth: (H, W) float32 metres (raw / ``raw_camera.depth_scale``), 0 = missing.
+            valid_fraction: fraction of returned depth pixels > 0.
+        """
+        size = (self.raw_camera.width, self.raw_camera.height)
+        bgr = read_image(rgb_path, channels=3, dtype=np.uint8, what="rgb", size=size)
+        raw = read_image(depth_path, channels=1, dtype=np.uint16, what="depth", size=size,
+                         hint=self._depth_hint)
+        for value in self._invalid:
+            raw[raw == value] = 0
+        if self._maps is not None:
+            bgr = cv2.remap(bgr, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            raw = cv2.remap(raw, *self._maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        if self._resize is not None:
+            bgr = cv2.resize(bgr, self._resize, interpolation=cv2.INTER_AREA)
+            # NEAREST_EXACT samples floor((u' + 0.5) s), the pixel under u''s centre; plain
+            # INTER_NEAREST samples floor(u' s), off by up to a pixel from the K adjustment.
+            raw = cv2.resize(raw, self._resize, interpolation=cv2.INTER_NEAREST_EXACT)
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        depth = np.divide(raw, np.float32(self.raw_camera.depth_scale), dtype=np.float32)
+        return rgb, depth, float(np.count_nonzero(raw)) / raw.size
+
+
 def _resolve_camera(path: Path, intrinsics) -> tuple[CameraIntrinsics, str]:
     """Raw (distorted, full-size) camera and where it came from, in precedence order:
     argument, override file, ``camera.yaml`` in the folder, folder name, TUM default."""
@@ -512,14 +676,13 @@ class TumSequence:
 
     Images are read when a frame is indexed and never cached, so memory does not grow with
     the number of frames read. Frame order: associated (rgb, depth) pairs sorted by rgb
-    time, then ``[::stride][:max_frames]``.
+    time, then ``[first_frame::stride][:max_frames]`` (``first_frame`` counts pairs before
+    the stride).
 
     Camera: ``intrinsics`` (a ``CameraIntrinsics`` or an override file path), else
     ``camera.yaml`` in the folder, else the Freiburg camera the folder name names, else
     TUM's default with a warning. Images must have the camera's width and height.
-    ``undistort`` remaps to the same pinhole K (rgb bilinear, depth nearest; pixels that
-    fall outside the source become 0); ``resize=(width, height)`` then resizes (rgb
-    INTER_AREA, depth nearest) and scales K (see ``CameraIntrinsics.scaled``).
+    ``undistort`` and ``resize=(width, height)`` are applied by ``ImageReader``.
 
     Ground truth (``groundtruth.txt``, optional) is interpolated at each rgb time with
     ``interpolate_poses(max_gap=gt_max_gap)``; ``Frame.T_w_c`` is None where that is not ok.
@@ -534,6 +697,7 @@ class TumSequence:
         resize: tuple[int, int] | None = None,
         max_frames: int | None = None,
         stride: int = 1,
+        first_frame: int = 0,
         offset: float = 0.0,
         max_difference: float = MAX_DIFFERENCE,
         gt_max_gap: float = 0.1,
@@ -541,30 +705,16 @@ class TumSequence:
         self.path = Path(path)
         if not self.path.is_dir():
             raise DatasetFileNotFoundError(f"TUM sequence folder not found: {self.path}")
-        if int(stride) < 1:
-            raise DatasetError(f"stride must be >= 1, got {stride}")
-        if max_frames is not None and int(max_frames) < 0:
-            raise DatasetError(f"max_frames must be >= 0 or None, got {max_frames}")
+        check_selection(first_frame=first_frame, stride=stride, max_frames=max_frames)
         if not (np.isfinite(max_difference) and max_difference > 0.0):
             raise DatasetError(f"max_difference must be a positive number, got {max_difference}")
 
-        self.raw_camera, camera_source = _resolve_camera(self.path, intrinsics)
-        self.undistort = bool(undistort)
-        camera = self.raw_camera.undistorted() if self.undistort else self.raw_camera
-        self._resize = None
-        if resize is not None:
-            w, h = (int(x) for x in resize)
-            if (w, h) != (camera.width, camera.height):
-                self._resize = (w, h)
-                camera = camera.scaled(w, h)
-        self.camera: CameraIntrinsics = camera
-        self._maps = None
-        if self.undistort and self.raw_camera.has_distortion:
-            raw = self.raw_camera
-            # Computed once; float maps keep sub-pixel accuracy (CV_16SC2 rounds to 1/32 px).
-            self._maps = cv2.initUndistortRectifyMap(
-                raw.K, np.asarray(raw.dist), None, raw.K, (raw.width, raw.height), cv2.CV_32FC1
-            )
+        raw_camera, camera_source = _resolve_camera(self.path, intrinsics)
+        self._images = ImageReader(raw_camera, undistort=undistort, resize=resize,
+                                   depth_hint="TUM depth is 16-bit PNG")
+        self.raw_camera: CameraIntrinsics = raw_camera
+        self.undistort = self._images.undistort
+        self.camera: CameraIntrinsics = self._images.camera
 
         rgb_list, depth_list = self.path / "rgb.txt", self.path / "depth.txt"
         rgb_t, rgb_names = read_file_list(rgb_list)
@@ -579,9 +729,9 @@ class TumSequence:
                 f"rgb.txt spans [{rgb_t[0]:.6f}, {rgb_t[-1]:.6f}] ({rgb_t.size} stamps), "
                 f"depth.txt spans [{depth_t[0]:.6f}, {depth_t[-1]:.6f}] ({depth_t.size} stamps)"
             )
-        i, j = i[:: int(stride)], j[:: int(stride)]
-        if max_frames is not None:
-            i, j = i[: int(max_frames)], j[: int(max_frames)]
+        keep = select_frames(i.size, first_frame=first_frame, stride=stride,
+                             max_frames=max_frames, what=f"{self.path} (associated pairs)")
+        i, j = i[keep], j[keep]
         self._rgb_t, self._depth_t = rgb_t[i], depth_t[j]
         self._rgb_files = [rgb_names[k] for k in i.tolist()]
         self._depth_files = [depth_names[k] for k in j.tolist()]
@@ -651,27 +801,10 @@ class TumSequence:
             yield self[k]
 
     def __getitem__(self, index: int) -> Frame:
-        if isinstance(index, (bool, np.bool_)) or not isinstance(index, (int, np.integer)):
-            raise TypeError(f"frame index must be an integer, got {type(index).__name__}")
-        n = len(self)
-        k = int(index) + n if index < 0 else int(index)
-        if not 0 <= k < n:
-            raise IndexError(f"frame index {index} out of range for {n} frames")
+        k = check_frame_index(index, len(self))
         rgb_path = self.path / self._rgb_files[k]
         depth_path = self.path / self._depth_files[k]
-        bgr = self._read_image(rgb_path, channels=3, dtype=np.uint8, what="rgb")
-        raw = self._read_image(depth_path, channels=1, dtype=np.uint16, what="depth")
-        if self._maps is not None:
-            bgr = cv2.remap(bgr, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            raw = cv2.remap(raw, *self._maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
-        if self._resize is not None:
-            bgr = cv2.resize(bgr, self._resize, interpolation=cv2.INTER_AREA)
-            # NEAREST_EXACT samples floor((u' + 0.5) s), the pixel under u''s centre; plain
-            # INTER_NEAREST samples floor(u' s), off by up to a pixel from the K adjustment.
-            raw = cv2.resize(raw, self._resize, interpolation=cv2.INTER_NEAREST_EXACT)
-        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        depth = np.divide(raw, np.float32(self.camera.depth_scale), dtype=np.float32)
-        valid_fraction = float(np.count_nonzero(raw)) / raw.size
+        rgb, depth, valid_fraction = self._images.read(rgb_path, depth_path)
         if valid_fraction == 0.0:
             logger.warning("%s frame %d: depth %s has no valid pixel", self.name, k, depth_path)
         return Frame(
@@ -686,31 +819,3 @@ class TumSequence:
             depth_path=str(depth_path),
             depth_valid_fraction=valid_fraction,
         )
-
-    def _read_image(self, path: Path, *, channels: int, dtype, what: str) -> np.ndarray:
-        """Read a PNG unchanged and check channels, dtype and the camera's size."""
-        if not path.is_file():
-            raise DatasetFileNotFoundError(f"{what} image not found: {path}")
-        try:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        except cv2.error as exc:
-            raise ImageError(f"{path}: cannot decode {what} image: {exc}") from None
-        if image is None:
-            raise ImageError(f"{path}: cannot decode {what} image (corrupt or not an image)")
-        got_channels = 1 if image.ndim == 2 else image.shape[2]
-        if got_channels != channels:
-            raise ImageError(
-                f"{path}: {what} image must have {channels} channel(s), got {got_channels}"
-            )
-        if image.dtype != dtype:
-            raise ImageError(
-                f"{path}: {what} image must be {np.dtype(dtype).name}, got {image.dtype.name}"
-                + (" (TUM depth is 16-bit PNG)" if what == "depth" else "")
-            )
-        h, w = image.shape[:2]
-        cam = self.raw_camera
-        if (w, h) != (cam.width, cam.height):
-            raise ImageError(
-                f"{path}: {what} image is {w}x{h}, camera expects {cam.width}x{cam.height}"
-            )
-        return image

@@ -385,6 +385,28 @@ def test_stride_max_frames_and_indexing(tmp_path):
     assert not seq.has_groundtruth and seq.groundtruth is None and seq[0].T_w_c is None
 
 
+def test_first_frame_counts_pairs_before_stride(tmp_path):
+    path = make_sequence(tmp_path, n=10)
+    T = np.tile(np.eye(4), (10, 1, 1))
+    T[:, 0, 3] = np.arange(10.0)
+    write_trajectory(path / "groundtruth.txt", 100.0 + 0.1 * np.arange(10), T)
+    seq = TumSequence(path, first_frame=4, stride=3, max_frames=2)
+    np.testing.assert_allclose(seq.timestamps, [100.4, 100.7])
+    np.testing.assert_allclose(seq.depth_timestamps, [100.405, 100.705])
+    frames = list(seq)
+    assert [f.index for f in frames] == [0, 1]
+    assert frames[0].rgb_path.endswith("rgb/4.png") and frames[1].rgb_path.endswith("rgb/7.png")
+    assert frames[1].T_w_c[0, 3] == pytest.approx(7.0)
+    assert len(seq.groundtruth[0]) == 10  # ground truth is not cut
+    assert len(TumSequence(path, first_frame=9)) == 1
+    np.testing.assert_array_equal(TumSequence(path, first_frame=0).timestamps,
+                                  TumSequence(path).timestamps)
+    with pytest.raises(DatasetError, match="first_frame 10 is past the last frame"):
+        TumSequence(path, first_frame=10)
+    with pytest.raises(DatasetError, match="first_frame must be >= 0"):
+        TumSequence(path, first_frame=-1)
+
+
 def test_ground_truth_in_temp_folder(tmp_path):
     path = make_sequence(tmp_path, n=4)
     gt_t = np.array([99.96, 100.04, 100.12, 100.36])  # gap 0.24 s around 100.2 and 100.3
