@@ -8,13 +8,21 @@ Output layout under ``out_dir``::
                               rewritten after each scheme so an interrupted run keeps the rest)
     results.md                the comparison table
     trajectories.png, ate_over_time.png, schemes.png
+
+The predictor runs once per frame: ``run_comparison`` wraps it in a ``CachedPredictor``, so
+every scheme's run tracks the very same Prediction objects (the first run predicts, the
+others read the cache). Speed is therefore reported twice per scheme: ``fps`` is wall clock
+(the first scheme's includes the prediction, the others' do not) and ``tracking_fps``
+excludes the time spent in the real predictor, so it compares across schemes.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields, is_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +35,9 @@ from uncertainty.prediction import POINT_FIELDS
 
 log = logging.getLogger(__name__)
 
-TABLE_COLUMNS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse", "rpe_trans_rmse_per_s", "fps",
-                 "keyframes", "loop_closures", "lost_frames")
+TABLE_COLUMNS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse", "rpe_trans_rmse_per_s",
+                 "tracking_fps", "keyframes", "loop_closures", "lost_frames")
+DEFAULT_CACHE_FRAMES = 400  # ~5 MB per 320x240 NIW Prediction: ~2 GB at the limit
 
 
 @dataclass(frozen=True)
@@ -36,6 +45,78 @@ class SchemeRun:
     scheme: str
     result: RunResult
     metrics: dict
+
+
+class CachedPredictor:
+    """``predict(frame)`` once per frame: later calls for the same ``frame.index`` return the
+    Prediction made the first time.
+
+    Meant for one sequence (``Frame.index`` is the position in it): a cached index whose
+    timestamp differs from the requested frame's is an error, not a silent wrong answer.
+    Cached predictions have their arrays made read-only, so a consumer that writes into
+    one fails loudly instead of changing what the next scheme sees.
+
+    Memory: the first ``max_frames`` distinct frames are kept (a 320x240 Prediction with
+    NIW fields is ~5 MB); frames beyond the limit are predicted on every call.
+
+    Thread-safe: ``run_slam`` predicts in its prefetch thread; one lock is held across
+    a cache miss, so a frame is never predicted twice even by concurrent callers.
+
+    Attributes:
+        calls: real ``predictor.predict`` calls made (cache misses).
+        hits: calls served from the cache.
+        predict_seconds: total wall time spent in the real predictor, seconds.
+    """
+
+    def __init__(self, predictor, max_frames: int = DEFAULT_CACHE_FRAMES):
+        if int(max_frames) < 0:
+            raise SlamError(f"cache max_frames must be >= 0, got {max_frames}")
+        self.predictor = predictor
+        self.name = getattr(predictor, "name", "")
+        self.max_frames = int(max_frames)
+        self._cache: dict[int, tuple[float, object]] = {}
+        self._lock = threading.Lock()
+        self._warned_full = False
+        self.calls = 0
+        self.hits = 0
+        self.predict_seconds = 0.0
+
+    def __len__(self) -> int:
+        return len(self._cache)
+
+    def predict(self, frame):
+        with self._lock:
+            entry = self._cache.get(int(frame.index))
+            if entry is not None:
+                stamp, pred = entry
+                if stamp != float(frame.timestamp):
+                    raise SlamError(
+                        f"prediction cache: frame index {frame.index} was cached at t={stamp:.6f}"
+                        f" but requested at t={float(frame.timestamp):.6f}; one CachedPredictor"
+                        " serves one sequence")
+                self.hits += 1
+                return pred
+            t0 = time.perf_counter()
+            pred = self.predictor.predict(frame)
+            self.predict_seconds += time.perf_counter() - t0
+            self.calls += 1
+            if len(self._cache) < self.max_frames:
+                self._cache[int(frame.index)] = (float(frame.timestamp), _read_only(pred))
+            elif not self._warned_full:
+                self._warned_full = True
+                log.info("prediction cache full (%d frames): later frames are predicted by "
+                         "every scheme's run", self.max_frames)
+            return pred
+
+
+def _read_only(pred):
+    if not is_dataclass(pred):
+        return pred
+    for f in fields(pred):
+        value = getattr(pred, f.name)
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+    return pred
 
 
 def scheme_fields(name: str) -> tuple:
@@ -73,7 +154,8 @@ def check_schemes(schemes: Sequence[str], prediction) -> None:
 def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | Path, *,
                    config: PipelineConfig | None = None,
                    progress_factory: Callable[[str, int], Callable] | None = None,
-                   sequence_name: str = "") -> dict[str, dict]:
+                   sequence_name: str = "", cache_frames: int = DEFAULT_CACHE_FRAMES,
+                   metadata: Mapping | None = None) -> dict[str, dict]:
     """Run every scheme in ``schemes`` on ``sequence`` and write the comparison to ``out_dir``.
 
     Args:
@@ -84,6 +166,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         config: pipeline configuration; the scheme is substituted per run.
         progress_factory: ``(scheme, n_frames) -> callback(count, result)`` for progress bars,
             returning an object with ``close()`` optional.
+        sequence_name: name written in results.json / results.md (default: the path).
+        cache_frames: predictions of at most this many frames are kept in memory and shared
+            by the schemes' runs (see ``CachedPredictor``); 0 predicts in every run.
+        metadata: extra JSON-safe entries for results.json's header (e.g. the task that
+            made it, so a resumable driver can recognise its own results).
     Returns:
         scheme -> metrics dict (the content of results.json's "schemes").
     """
@@ -93,6 +180,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     config = config or PipelineConfig()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    predictor = CachedPredictor(predictor, cache_frames)
     first = predictor.predict(sequence[0])
     check_schemes(schemes, first)
     gt = sequence.groundtruth if getattr(sequence, "has_groundtruth", False) else None
@@ -102,9 +190,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
               "frames": len(sequence), "predictor": getattr(predictor, "name", ""),
               "tracking_resolution": list(sequence.camera.width_height)
               if hasattr(sequence.camera, "width_height")
-              else [int(first.points.shape[1]), int(first.points.shape[0])]}
+              else [int(first.points.shape[1]), int(first.points.shape[0])],
+              **dict(metadata or {})}
     for scheme in schemes:
         cb = progress_factory(scheme, len(sequence)) if progress_factory else None
+        predict_before = predictor.predict_seconds
         try:
             res = run_slam(sequence, predictor, with_scheme(config, scheme),
                            trajectory_path=out_dir / scheme / "trajectory.txt", progress=cb)
@@ -116,6 +206,12 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                    "lost_frames": sum(e.kind == "lost" for e in res.events),
                    "recoveries": [e.frame_index for e in res.events if e.kind == "recovered"],
                    "seconds": res.seconds}
+        # The prediction is shared (cached); the per-scheme cost is tracking and backend.
+        predict_seconds = predictor.predict_seconds - predict_before
+        tracking_seconds = float(np.sum(res.frame_seconds)) - predict_seconds
+        metrics["predict_seconds"] = predict_seconds
+        metrics["tracking_fps"] = (len(res.timestamps) / tracking_seconds
+                                   if tracking_seconds > 0 else None)
         if gt is not None:
             tm = evaluation.evaluate(res.timestamps, res.T_w_c, gt[0], gt[1])
             metrics.update(tm.to_dict())
@@ -125,8 +221,12 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         results[scheme] = metrics
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
         log.info("%s: %s", scheme, {k: metrics.get(k) for k in TABLE_COLUMNS})
-    table = evaluation.results_table_markdown(
-        results, columns=[c for c in TABLE_COLUMNS if any(c in r for r in results.values())])
+    log.info("predictor ran on %d frames (%.1f s); %d predictions reused", predictor.calls,
+             predictor.predict_seconds, predictor.hits)
+    tracking_fps = evaluation.Column("tracking_fps", "tracking speed (frames/s)", ".1f", "higher")
+    columns = [tracking_fps if c == "tracking_fps" else c for c in TABLE_COLUMNS
+               if any(c in r for r in results.values())]
+    table = evaluation.results_table_markdown(results, columns=columns)
     write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{table}\n")
     if gt is not None and runs:
         from slam import plotting

@@ -218,3 +218,50 @@ def plot_curves(
         if title:
             _title(out, [ax], title)
     return _result(out, [ax])
+
+
+def plot_ratio_intervals(
+    out: Target,
+    ratios: Mapping[str, Mapping[str, tuple[float, float, float]]],
+    *,
+    reference: str = "",
+    title: str = "",
+) -> Path | list[Axes]:
+    """Per-scheme mean ratio to a reference with its interval, one panel per metric.
+
+    Args:
+        out: output path, or one Axes per metric.
+        ratios: metric key -> scheme -> (mean, low, high) ratios (dimensionless, e.g.
+            ``slam.statistics.RatioSummary``'s mean, ci_low, ci_high). A NaN or None
+            low/high draws the point without a bar; a NaN mean leaves the scheme out.
+            Known metric keys get their label from ``slam.evaluation.COLUMNS``.
+        reference: name of the reference scheme, drawn as the line at ratio 1.
+        title: figure title.
+    """
+    metrics = list(ratios)
+    names = list(dict.fromkeys(name for per in ratios.values() for name in per))
+    width = max(3.0, 0.7 * len(names) + 1.5)
+    with _axes_for(out, max(1, len(metrics)), panel_size=(width, 3.5)) as axes:
+        for ax, key in zip(axes, metrics):
+            ax.axhline(1.0, color="0.3", linestyle="--", linewidth=1.0,
+                       label=f"reference {reference}" if reference else "reference")
+            for k, name in enumerate(names):
+                if name not in ratios[key]:
+                    continue
+                mean, low, high = (np.nan if v is None else float(v) for v in ratios[key][name])
+                if not np.isfinite(mean):
+                    continue
+                yerr = None
+                if np.isfinite(low) and np.isfinite(high):
+                    yerr = [[mean - low], [high - mean]]
+                ax.errorbar([k], [mean], yerr=yerr, fmt="o", capsize=4,
+                            color=f"C{k % 10}", label=name)
+            ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right")
+            ax.set_xlim(-0.5, len(names) - 0.5)
+            # A ratio has no unit: "ATE RMSE (m)" -> "ATE RMSE ratio".
+            header = COLUMNS[key].header.split(" (")[0] if key in COLUMNS else key
+            ax.set_ylabel(f"{header} ratio")
+            ax.grid(True, axis="y", alpha=0.3)
+        if title:
+            _title(out, axes, title)
+    return _result(out, axes)

@@ -137,3 +137,28 @@ def test_curves_are_drawn_as_given():
     assert ax.get_ylabel() == "RMSE [m]"
     with pytest.raises(ValueError, match=r"oracle: expected x and y of equal shape"):
         plot_curves(ax, {"oracle": (x, y[:-1])}, xlabel="c", ylabel="r")
+
+
+def test_ratio_intervals_draw_means_and_bars_per_metric(tmp_path):
+    from slam.plotting import plot_ratio_intervals
+
+    ratios = {
+        "ate_rmse": {"conf": (1.0, 1.0, 1.0), "niw_epi": (0.8, 0.7, 0.95),
+                     "uniform": (1.3, None, None)},
+        "rpe_trans_rmse": {"niw_epi": (0.9, 0.85, 1.1), "uniform": (float("nan"), 1.0, 2.0)},
+    }
+    fig = Figure()
+    axes = list(fig.subplots(1, 2))
+    plot_ratio_intervals(axes, ratios, reference="conf")
+    ate, rpe = axes
+    means = {c.get_label(): c.lines[0].get_xydata().tolist() for c in ate.containers}
+    assert means == {"conf": [[0.0, 1.0]], "niw_epi": [[1.0, 0.8]], "uniform": [[2.0, 1.3]]}
+    bars = {c.get_label(): c.lines[2] for c in ate.containers}
+    np.testing.assert_allclose(bars["niw_epi"][0].get_segments()[0], [[1.0, 0.7], [1.0, 0.95]])
+    assert bars["uniform"] == ()  # no interval: the point alone
+    assert [t.get_text() for t in rpe.get_xticklabels()] == ["conf", "niw_epi", "uniform"]
+    assert [c.get_label() for c in rpe.containers] == ["niw_epi"]  # NaN mean left out
+    assert list(ate.lines[0].get_ydata()) == [1.0, 1.0]  # the reference line
+    assert ate.get_ylabel() == "ATE RMSE ratio"
+    path = plot_ratio_intervals(tmp_path / "ratios.png", ratios, reference="conf", title="t")
+    assert fraction_of_colour(read_png(path), "C1") > 1e-4

@@ -1,0 +1,521 @@
+#!/usr/bin/env python
+"""Paired comparison of weighting schemes over sequences and seeds (the protocol).
+
+    python benchmarks/compare_schemes.py --sequences SPEC [SPEC ...] --seeds 0,1,2
+        --schemes conf,niw_epi,... --reference conf --out DIR
+        [--max-frames N] [--predictor trust3r]
+
+A single SLAM run proves little about which scheme is better (orderings flip with tiny
+numerical differences). A *run* here is one (sequence, seed) pair: the predictor for seed k
+is ``make_predictor(NAME, seed=k)`` (which head-training seed's checkpoint to load), and
+every scheme of a run tracks the same frames with the same predictions
+(``slam.experiment.run_comparison``). Schemes are then compared run by run as ratios to
+the reference scheme (``slam.statistics``), with a bootstrap interval over runs that
+resamples sequences, then seeds within them.
+
+A predictor without a ``seed`` option (e.g. ``sensor``) ignores --seeds: one run per
+sequence, stored under seed ``none`` (the outputs say so).
+
+SPEC is one of:
+- ``PATH``: a sequence folder (TUM, or whatever ``datasets.open_sequence`` reads);
+- ``PATH@FIRST:STOP``: frames FIRST..STOP-1 of it (either bound may be left out), e.g.
+  ``/work/shared/data/7scenes/redkitchen_first1000@700:1000``;
+- ``synthetic:SEED:FRAMES``: a synthetic sequence generated once into --cache by
+  ``run_tum.default_sequence``.
+--max-frames N then keeps at most N frames of each sequence.
+
+Output (resumable: a task whose results.json already lists every requested scheme, made
+by the same task, is skipped):
+
+    DIR/<sequence>/<seed>/   run_comparison's output (results.json, trajectories, plots)
+    DIR/compare.json         runs, per-sequence mean/std, per-scheme ratio summaries
+    DIR/compare.md           the same as Markdown tables, the command line at the top
+    DIR/ratios.png           per-scheme mean ratio with its interval, one panel per metric
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import logging
+import re
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from datasets.errors import Trust3RError  # noqa: E402
+from slam.errors import SlamError  # noqa: E402
+
+log = logging.getLogger("compare_schemes")
+
+METRICS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse")  # compared per run; lower is better
+NO_SEED = "none"  # seed label of a predictor without seeds
+_RANGE = re.compile(r"^(\d*):(\d*)$")
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    """A parsed --sequences entry.
+
+    Attributes:
+        text: the entry as given.
+        path: the sequence folder, or None for a synthetic entry.
+        first, stop: frame range [first, stop) (stop None: to the end).
+        synthetic_seed, synthetic_frames: the generator's seed and length, or None.
+    """
+
+    text: str
+    path: Path | None = None
+    first: int = 0
+    stop: int | None = None
+    synthetic_seed: int | None = None
+    synthetic_frames: int | None = None
+
+
+def parse_spec(text: str) -> SequenceSpec:
+    """``PATH``, ``PATH@FIRST:STOP`` or ``synthetic:SEED:FRAMES`` -> ``SequenceSpec``."""
+    if text.startswith("synthetic:"):
+        parts = text.split(":")
+        try:
+            seed, frames = (int(p) for p in parts[1:])
+        except ValueError:
+            raise SlamError(f"sequence {text!r}: expected synthetic:SEED:FRAMES with integers, "
+                            "e.g. synthetic:7:300") from None
+        if frames < 1:
+            raise SlamError(f"sequence {text!r}: FRAMES must be >= 1, got {frames}")
+        return SequenceSpec(text, synthetic_seed=seed, synthetic_frames=frames)
+    path, at, rng = text.rpartition("@")
+    if not at or not _RANGE.match(rng):
+        if at and ":" in rng:
+            raise SlamError(f"sequence {text!r}: expected PATH@FIRST:STOP with integers, "
+                            f"got range {rng!r}")
+        return SequenceSpec(text, path=Path(text))
+    first_s, stop_s = _RANGE.match(rng).groups()
+    first = int(first_s) if first_s else 0
+    stop = int(stop_s) if stop_s else None
+    if stop is not None and stop <= first:
+        raise SlamError(f"sequence {text!r}: empty frame range {first}:{stop}")
+    return SequenceSpec(text, path=Path(path), first=first, stop=stop)
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise SlamError(f"--seeds: expected comma-separated integers like 0,1,2, got {text!r}") \
+            from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise SlamError(f"--seeds: expected distinct integers like 0,1,2, got {text!r}")
+    return seeds
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise SlamError(f"--resolution: expected WxH like 320x240, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise SlamError(f"--resolution: width and height must be positive, got {text!r}")
+    return w, h
+
+
+def _frame_range(spec: SequenceSpec, max_frames: int | None) -> tuple[int, int | None]:
+    stop = spec.stop
+    if max_frames is not None:
+        stop = spec.first + max_frames if stop is None else min(stop, spec.first + max_frames)
+    return spec.first, stop
+
+
+def sequence_name(spec: SequenceSpec, folder: Path, max_frames: int | None) -> str:
+    """Folder-safe name of the frames a spec selects, e.g. ``redkitchen_first1000_700-1000``."""
+    first, stop = _frame_range(spec, max_frames)
+    if first == 0 and stop is None:
+        return folder.name
+    return f"{folder.name}_{first}-{'end' if stop is None else stop}"
+
+
+def synthetic_folder(cache: Path, seed: int, frames: int, progress: bool) -> Path:
+    """The synthetic sequence ``seed``/``frames``, generated once by ``run_tum``."""
+    import run_tum
+
+    if "seed" in inspect.signature(run_tum.default_sequence).parameters:
+        return run_tum.default_sequence(cache, frames, progress, seed=seed)
+    if seed != run_tum.DEFAULT_SYNTHETIC["seed"]:
+        raise SlamError(f"synthetic:{seed}:{frames}: run_tum.default_sequence generates only "
+                        f"seed {run_tum.DEFAULT_SYNTHETIC['seed']} (it takes no seed argument)")
+    return run_tum.default_sequence(cache, frames, progress)
+
+
+class _FrameRange:
+    """Frames [first, first + len) of a sequence, re-indexed from 0; other attributes
+    (camera, ground truth, path) are the sequence's. Used until ``datasets.open_sequence``
+    (which takes ``first_frame``) exists."""
+
+    def __init__(self, sequence, first: int):
+        self._sequence, self._first = sequence, int(first)
+
+    def __len__(self) -> int:
+        return max(0, len(self._sequence) - self._first)
+
+    def __getitem__(self, index: int):
+        n = len(self)
+        k = int(index) + n if index < 0 else int(index)
+        if not 0 <= k < n:
+            raise IndexError(f"frame index {index} out of range for {n} frames")
+        return dataclasses.replace(self._sequence[self._first + k], index=k)
+
+    def __iter__(self):
+        for k in range(len(self)):
+            yield self[k]
+
+    def __getattr__(self, name):
+        return getattr(self._sequence, name)
+
+
+def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
+              resolution: tuple[int, int]):
+    """The frames of ``spec`` (in ``folder``) as a re-iterable sequence with ground truth."""
+    first, stop = _frame_range(spec, max_frames)
+    count = None if stop is None else stop - first
+    try:
+        from datasets import open_sequence
+    except ImportError:  # datasets.open_sequence not there yet: TUM folders only
+        open_sequence = None
+    if open_sequence is not None:
+        sequence = open_sequence(folder, first_frame=first, max_frames=count, resize=resolution,
+                                 undistort=True)
+    else:
+        from datasets.tum import TumSequence
+
+        if not (folder / "rgb.txt").is_file() and folder.is_dir():
+            raise SlamError(f"{folder}: not a TUM folder (no rgb.txt); other layouts need "
+                            "datasets.open_sequence")
+        sequence = TumSequence(folder, resize=resolution, undistort=True,
+                               max_frames=None if stop is None else stop)
+        if first:
+            sequence = _FrameRange(sequence, first)
+    if len(sequence) == 0:
+        raise SlamError(f"sequence {spec.text!r}: no frames in range {first}:{stop}")
+    if not getattr(sequence, "has_groundtruth", False):
+        raise SlamError(f"sequence {spec.text!r}: no ground truth; schemes are compared on "
+                        "ATE/RPE")
+    return sequence
+
+
+def make_seeded_predictor(name: str, seed: int):
+    """``(make_predictor(name, seed=seed), True)``, or ``(make_predictor(name), False)`` when
+    the predictor has no ``seed`` option (its factory rejects the keyword)."""
+    from uncertainty.predictors import make_predictor
+
+    try:
+        return make_predictor(name, seed=seed), True
+    except (Trust3RError, TypeError) as exc:
+        # Only "this factory takes no seed": any other failure (a missing checkpoint for
+        # this seed, say) must not silently fall back to an unseeded predictor.
+        if "unexpected keyword argument 'seed'" not in str(exc):
+            raise
+    return make_predictor(name), False
+
+
+@dataclass(frozen=True)
+class Task:
+    sequence: str  # name, also the folder under --out
+    spec: SequenceSpec
+    folder: Path  # the sequence folder (a synthetic one in the cache)
+    seed: int | None  # None: the predictor has no seeds
+    out: Path
+
+    @property
+    def seed_label(self) -> str:
+        return NO_SEED if self.seed is None else str(self.seed)
+
+    @property
+    def run_id(self) -> tuple[str, str]:
+        return (self.sequence, self.seed_label)
+
+
+def task_metadata(task: Task, args) -> dict:
+    """What identifies a task's results: a results.json with other values is not ours."""
+    first, stop = _frame_range(task.spec, args.max_frames)
+    return {"sequence": task.sequence, "folder": str(task.folder.resolve()),
+            "frames": [first, stop], "seed": task.seed, "predictor": args.predictor,
+            "resolution": args.resolution,
+            "config": str(Path(args.config).resolve()) if args.config else None}
+
+
+def task_done(task: Task, schemes, meta: dict) -> bool:
+    """True when ``task.out/results.json`` lists every scheme in ``schemes`` for this task.
+
+    Raises:
+        SlamError: the results there were made by another task (other frames, predictor,
+            ...): writing over them would silently mix two experiments.
+    """
+    path = task.out / "results.json"
+    if not path.is_file():
+        return False
+    try:
+        done = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SlamError(f"{path}: not valid JSON ({exc}); remove it to rerun") from None
+    theirs = done.get("task")
+    if theirs != meta:
+        diff = ("no task recorded" if not isinstance(theirs, dict) else ", ".join(
+            f"{k} {theirs.get(k)!r} (now {v!r})" for k, v in meta.items() if theirs.get(k) != v))
+        raise SlamError(f"{path} was written by another task: {diff}; use another --out")
+    return all(s in done.get("schemes", {}) for s in schemes)
+
+
+def collect(tasks: list[Task], schemes) -> dict[str, dict[str, dict]]:
+    """metric -> scheme -> run id -> value, read from every task's results.json."""
+    values = {m: {s: {} for s in schemes} for m in METRICS}
+    for task in tasks:
+        done = json.loads((task.out / "results.json").read_text())["schemes"]
+        for m in METRICS:
+            for s in schemes:
+                values[m][s][task.run_id] = done.get(s, {}).get(m)
+    return values
+
+
+def aggregate(values: dict[str, dict[str, dict]], *, reference: str, n_boot: int,
+              confidence: float, method: str) -> dict:
+    """Per-sequence mean/std over seeds and per-scheme ratio summaries (JSON-safe)."""
+    from slam.statistics import mean_std, paired_ratios, ratio_summary
+
+    sequences = list(dict.fromkeys(rid[0] for per in values[METRICS[0]].values() for rid in per))
+    per_sequence = {}
+    for seq in sequences:
+        per_sequence[seq] = {}
+        for m in METRICS:
+            stats = mean_std({s: {rid[1]: v for rid, v in runs.items() if rid[0] == seq}
+                              for s, runs in values[m].items()})
+            for s, ms in stats.items():
+                per_sequence[seq].setdefault(s, {})[m] = ms.to_dict()
+    ratios = {}
+    for m in METRICS:
+        ratios[m] = {}
+        for s, r in paired_ratios(values[m], reference).items():
+            summary = ratio_summary(r, n_boot=n_boot, confidence=confidence, method=method)
+            ratios[m][s] = {**summary.to_dict(),
+                            "per_run": {"/".join(rid): v for rid, v in r.as_dict().items()}}
+    return {"per_sequence": per_sequence, "ratios": ratios}
+
+
+# ------------------------------------------------------------------ report
+
+
+def _fmt(value, spec: str = ".4f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
+
+
+def report_markdown(report: dict) -> str:
+    from slam.evaluation import COLUMNS
+
+    ref, conf = report["reference"], report["confidence"]
+    lines = ["# Paired comparison of weighting schemes", "", f"`{report['command']}`", ""]
+    seeds = (f"seeds {', '.join(map(str, report['seeds']))}" if report["seeded"] else
+             f"predictor has no seeds: one run per sequence (--seeds "
+             f"{','.join(map(str, report['seeds']))} ignored)")
+    n_runs, n_seq = len(report["runs"]), len(report["per_sequence"])
+    lines += [f"Predictor `{report['predictor']}`, {seeds}; {_count(n_runs, 'run')} over "
+              f"{_count(n_seq, 'sequence')}; reference `{ref}`. Intervals: "
+              f"{conf:.0%} percentile bootstrap of the mean per-run ratio "
+              f"({report['bootstrap']}, {report['n_boot']} resamples; cluster = sequences, "
+              "then seeds within them)"
+              + ("; one run gives no interval." if n_runs < 2 else "."), ""]
+    lines += [f"## Ratio to `{ref}` (mean over runs [{conf:.0%} interval]; < 1 is better)", ""]
+    heads = [COLUMNS[m].header.split(" (")[0] for m in METRICS]
+    lines += ["| scheme | " + " | ".join(heads) + " | geo. mean ATE | runs |",
+              "|---|" + "---:|" * (len(METRICS) + 2)]
+    for s in report["schemes"]:
+        cells = []
+        for m in METRICS:
+            r = report["ratios"][m][s]
+            cell = _fmt(r["mean"], ".3f")
+            if r["ci_low"] is not None:
+                cell += f" [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
+            cells.append(cell)
+        ate = report["ratios"][METRICS[0]][s]
+        lines.append(f"| {s} | " + " | ".join(cells)
+                     + f" | {_fmt(ate['geometric_mean'], '.3f')} | {ate['n']} |")
+    lines += ["", "## Per sequence (mean ± std over seeds)", ""]
+    for seq, per in report["per_sequence"].items():
+        lines += [f"### {seq}", "", "| scheme | " + " | ".join(COLUMNS[m].header for m in METRICS)
+                  + " | runs |", "|---|" + "---:|" * (len(METRICS) + 1)]
+        for s in report["schemes"]:
+            cells = []
+            for m in METRICS:
+                ms = per[s][m]
+                cell = _fmt(ms["mean"], COLUMNS[m].fmt)
+                if ms["std"] is not None:
+                    cell += f" ± {ms['std']:{COLUMNS[m].fmt}}"
+                cells.append(cell)
+            lines.append(f"| {s} | " + " | ".join(cells) + f" | {per[s][METRICS[0]]['n']} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(out: Path, report: dict) -> None:
+    from slam import plotting
+    from slam.results_io import write_json_atomic, write_text_atomic
+
+    write_json_atomic(out / "compare.json", report)
+    write_text_atomic(out / "compare.md", report_markdown(report))
+    intervals = {m: {s: (r["mean"], r["ci_low"], r["ci_high"]) for s, r in per.items()}
+                 for m, per in report["ratios"].items()}
+    plotting.plot_ratio_intervals(out / "ratios.png", intervals, reference=report["reference"],
+                                  title=f"ratio to {report['reference']} over "
+                                        f"{len(report['runs'])} runs")
+
+
+# ------------------------------------------------------------------ command line
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sequences", nargs="+", required=True, metavar="SPEC",
+                   help="PATH, PATH@FIRST:STOP or synthetic:SEED:FRAMES")
+    p.add_argument("--seeds", default="0", help="comma-separated predictor seeds (default 0)")
+    p.add_argument("--schemes", required=True, help="comma-separated weighting schemes")
+    p.add_argument("--reference", required=True, help="scheme the others are divided by")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--predictor", default="trust3r", help="registered predictor name")
+    p.add_argument("--max-frames", type=int, help="at most N frames of each sequence")
+    p.add_argument("--resolution", default="320x240", help="tracking resolution WxH")
+    p.add_argument("--config", help="YAML/JSON pipeline configuration (unknown keys rejected)")
+    p.add_argument("--n-boot", type=int, default=10000, help="bootstrap resamples")
+    p.add_argument("--confidence", type=float, default=0.95, help="interval coverage")
+    p.add_argument("--bootstrap", default="auto", choices=("auto", "plain", "cluster"),
+                   help="resampling: cluster (sequences, then seeds; auto's choice) or plain")
+    p.add_argument("--cache-frames", type=int, default=400,
+                   help="predictions kept in memory and shared by the schemes of a run")
+    p.add_argument("--cache", default=str(REPO / "cache"), help="synthetic sequences' folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("-v", "--verbose", action="store_true", help="info logging")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return run(args, command=shlex.join(["python", "benchmarks/compare_schemes.py", *argv]))
+    except Trust3RError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+def run(args, *, command: str) -> int:
+    from slam.config import load_config
+    from slam.experiment import run_comparison, scheme_fields
+    from slam.pipeline import PipelineConfig
+
+    schemes = list(dict.fromkeys(s.strip() for s in args.schemes.split(",") if s.strip()))
+    for s in schemes:
+        scheme_fields(s)  # unknown name -> error listing the valid ones
+    if args.reference not in schemes:
+        raise SlamError(f"--reference {args.reference!r} is not among --schemes "
+                        f"{','.join(schemes)}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise SlamError(f"--max-frames must be >= 1, got {args.max_frames}")
+    seeds = parse_seeds(args.seeds)
+    resolution = parse_resolution(args.resolution)
+    config = load_config(args.config, base=PipelineConfig()) if args.config else PipelineConfig()
+    out = Path(args.out)
+
+    # Plan: open every sequence first, so a bad spec fails before hours of runs.
+    sequences = {}
+    for text in args.sequences:
+        spec = parse_spec(text)
+        folder = spec.path
+        if folder is None:
+            folder = synthetic_folder(Path(args.cache), spec.synthetic_seed,
+                                      spec.synthetic_frames, progress=not args.no_progress)
+        name = sequence_name(spec, folder, args.max_frames)
+        if name in sequences:
+            raise SlamError(f"sequences {sequences[name][0].text!r} and {text!r} have the same "
+                            f"name {name!r}")
+        sequences[name] = (spec, folder, open_spec(spec, folder=folder,
+                                                   max_frames=args.max_frames,
+                                                   resolution=resolution))
+    predictor, seeded = make_seeded_predictor(args.predictor, seeds[0])
+    if not seeded:
+        log.warning("predictor %s has no seed option: --seeds ignored, one run per sequence",
+                    args.predictor)
+    tasks = [Task(name, spec, folder, seed, out / name / (str(seed) if seeded else NO_SEED))
+             for seed in (seeds if seeded else [None])
+             for name, (spec, folder, _) in sequences.items()]
+
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), desc="runs", unit="run")
+    runs, current_seed = [], seeds[0] if seeded else None
+    try:
+        for task in tasks:
+            meta = task_metadata(task, args)
+            skipped = task_done(task, schemes, meta)
+            if not skipped:
+                if task.seed != current_seed:
+                    predictor, _ = make_seeded_predictor(args.predictor, task.seed)
+                    current_seed = task.seed
+                factory = _postfix_factory(bar, task) if bar is not None else None
+                run_comparison(sequences[task.sequence][2], predictor, schemes, task.out,
+                               config=config, progress_factory=factory,
+                               sequence_name=task.sequence, cache_frames=args.cache_frames,
+                               metadata={"task": meta})
+            else:
+                log.info("%s/%s: done before, skipped", task.sequence, task.seed_label)
+            runs.append({"sequence": task.sequence, "seed": task.seed_label,
+                         "dir": str(task.out.relative_to(out)), "skipped": skipped})
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    stats = aggregate(collect(tasks, schemes), reference=args.reference, n_boot=args.n_boot,
+                      confidence=args.confidence, method=args.bootstrap)
+    method = "plain" if args.bootstrap == "plain" else "cluster"
+    report = {"command": command, "predictor": args.predictor, "seeded": seeded,
+              "seeds": seeds, "reference": args.reference, "schemes": schemes,
+              "metrics": list(METRICS), "confidence": args.confidence, "n_boot": args.n_boot,
+              "bootstrap": method,
+              "sequences": {name: spec.text for name, (spec, _, _) in sequences.items()},
+              "runs": runs, **stats, "pipeline_config": dataclasses.asdict(config)}
+    if not seeded:
+        report["note"] = (f"predictor {args.predictor!r} has no seeds: one run per sequence; "
+                          "--seeds ignored")
+    write_report(out, report)
+    print((out / "compare.md").read_text())
+    print(f"written: {out}/compare.json, {out}/compare.md, {out}/ratios.png")
+    return 0
+
+
+def _postfix_factory(bar, task: Task):
+    def factory(scheme, total):
+        def progress(count, result):
+            if count == total or count % 10 == 0:
+                bar.set_postfix_str(f"{task.sequence}/{task.seed_label} {scheme} "
+                                    f"{count}/{total}")
+
+        return progress
+
+    return factory
+
+
+if __name__ == "__main__":
+    sys.exit(main())
