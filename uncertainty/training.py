@@ -226,7 +226,7 @@ class RealSpec:
 
 def load_real_frames(spec: RealSpec, *, cache_dir: str | Path | None = None,
                      resolution: tuple[int, int] = (320, 240),
-                     progress: Callable[[int], object] | None = None) -> FrameSet:
+                     progress: Callable[[int, int], object] | None = None) -> FrameSet:
     """Frames of a real range with pseudo ground-truth depth (``RealSpec``), as a FrameSet.
 
     Labels are ``datasets.pseudo_gt.leave_window_out_depth`` renders of a TSDF fused from
@@ -237,7 +237,7 @@ def load_real_frames(spec: RealSpec, *, cache_dir: str | Path | None = None,
     from datasets.pseudo_gt import leave_window_out_depth
 
     seq = open_sequence(spec.path, first_frame=spec.first, max_frames=spec.stop - spec.first,
-                        resolution=resolution)
+                        resize=resolution)
     targets = list(range(0, len(seq), spec.every))
     cache = Path(cache_dir) / f"{spec.name}_{resolution[0]}x{resolution[1]}.npz" if (
         cache_dir is not None) else None
@@ -1022,8 +1022,9 @@ def main(argv: list[str] | None = None) -> int:
             for text in texts:
                 spec = RealSpec.parse(text, every=args.real_every, window=args.real_window)
                 with tqdm(desc=f"labels {spec.name}", unit="frame", leave=False) as bar:
-                    real[split].append(load_real_frames(spec, cache_dir=args.label_cache,
-                                                        progress=bar.update))
+                    real[split].append(load_real_frames(
+                        spec, cache_dir=args.label_cache,
+                        progress=lambda done, total, bar=bar: bar.update(1)))
                 data_info.setdefault(f"real_{split}", []).append(
                     {**dataclasses.asdict(spec), "path": Path(spec.path).name,
                      "frames": len(real[split][-1]),
