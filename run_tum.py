@@ -67,11 +67,12 @@ def _resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
-def default_sequence(cache: Path, frames: int, progress: bool) -> Path:
-    """Generate (once) the embedded default synthetic sequence and return its folder."""
+def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None = None) -> Path:
+    """Generate (once) the embedded default synthetic sequence (or another ``seed``'s) and
+    return its folder."""
     from datasets import synthetic
 
-    seed = DEFAULT_SYNTHETIC["seed"]
+    seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
     folder = cache / f"synthetic_seed{seed}_{frames}f"
     done = folder / ".complete"
     if done.is_file():

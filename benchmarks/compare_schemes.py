@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import logging
 import re
@@ -144,38 +143,7 @@ def synthetic_folder(cache: Path, seed: int, frames: int, progress: bool) -> Pat
     """The synthetic sequence ``seed``/``frames``, generated once by ``run_tum``."""
     import run_tum
 
-    if "seed" in inspect.signature(run_tum.default_sequence).parameters:
-        return run_tum.default_sequence(cache, frames, progress, seed=seed)
-    if seed != run_tum.DEFAULT_SYNTHETIC["seed"]:
-        raise SlamError(f"synthetic:{seed}:{frames}: run_tum.default_sequence generates only "
-                        f"seed {run_tum.DEFAULT_SYNTHETIC['seed']} (it takes no seed argument)")
-    return run_tum.default_sequence(cache, frames, progress)
-
-
-class _FrameRange:
-    """Frames [first, first + len) of a sequence, re-indexed from 0; other attributes
-    (camera, ground truth, path) are the sequence's. Used until ``datasets.open_sequence``
-    (which takes ``first_frame``) exists."""
-
-    def __init__(self, sequence, first: int):
-        self._sequence, self._first = sequence, int(first)
-
-    def __len__(self) -> int:
-        return max(0, len(self._sequence) - self._first)
-
-    def __getitem__(self, index: int):
-        n = len(self)
-        k = int(index) + n if index < 0 else int(index)
-        if not 0 <= k < n:
-            raise IndexError(f"frame index {index} out of range for {n} frames")
-        return dataclasses.replace(self._sequence[self._first + k], index=k)
-
-    def __iter__(self):
-        for k in range(len(self)):
-            yield self[k]
-
-    def __getattr__(self, name):
-        return getattr(self._sequence, name)
+    return run_tum.default_sequence(cache, frames, progress, seed=seed)
 
 
 def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
@@ -183,23 +151,10 @@ def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
     """The frames of ``spec`` (in ``folder``) as a re-iterable sequence with ground truth."""
     first, stop = _frame_range(spec, max_frames)
     count = None if stop is None else stop - first
-    try:
-        from datasets import open_sequence
-    except ImportError:  # datasets.open_sequence not there yet: TUM folders only
-        open_sequence = None
-    if open_sequence is not None:
-        sequence = open_sequence(folder, first_frame=first, max_frames=count, resize=resolution,
-                                 undistort=True)
-    else:
-        from datasets.tum import TumSequence
+    from datasets import open_sequence
 
-        if not (folder / "rgb.txt").is_file() and folder.is_dir():
-            raise SlamError(f"{folder}: not a TUM folder (no rgb.txt); other layouts need "
-                            "datasets.open_sequence")
-        sequence = TumSequence(folder, resize=resolution, undistort=True,
-                               max_frames=None if stop is None else stop)
-        if first:
-            sequence = _FrameRange(sequence, first)
+    sequence = open_sequence(folder, first_frame=first, max_frames=count, resize=resolution,
+                             undistort=True)
     if len(sequence) == 0:
         raise SlamError(f"sequence {spec.text!r}: no frames in range {first}:{stop}")
     if not getattr(sequence, "has_groundtruth", False):

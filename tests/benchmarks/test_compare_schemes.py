@@ -150,7 +150,6 @@ def test_specs_parse_and_a_range_selects_those_frames(synthetic_small):
         (("--sequences", "{seq}@9:3"), "empty frame range 9:3"),
         (("--sequences", "{seq}@a:3"), "expected PATH@FIRST:STOP with integers"),
         (("--sequences", "synthetic:7"), "expected synthetic:SEED:FRAMES"),
-        (("--sequences", "synthetic:8:10"), "generates only seed 7"),
         (("--sequences", "{seq}", "{seq}"), "have the same name 'seq'"),
         (("--sequences", "{tmp}/nope"), "nope"),
         (("--sequences", "{seq}", "--reference", "conf"), "--reference 'conf' is not among"),
