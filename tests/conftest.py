@@ -52,3 +52,12 @@ def synthetic_clean(tmp_path_factory) -> Path:
     generate_sequence(out, frames=12, seed=5,
                       config=SyntheticConfig(width=320, height=240, sensor_noise=False))
     return out
+
+
+@pytest.fixture(scope="session")
+def seven_scenes_dir() -> Path:
+    """The shared 7-Scenes redkitchen frames (training range 0-699, held out 700-999)."""
+    path = shared_data_root() / "7scenes" / "redkitchen_first1000"
+    if not path.is_dir():
+        pytest.skip(f"7-Scenes redkitchen frames not found at {path} (set {DATA_ENV})")
+    return path

@@ -54,6 +54,17 @@ def test_run_tum_on_a_few_real_frames(rpy_dir, tmp_path):
     _check_outputs(out, ["sensor"], 30, ate_bound=0.05)
 
 
+def test_run_tum_on_a_seven_scenes_range(seven_scenes_dir, tmp_path):
+    """A 7-Scenes folder (frame-*.pose.txt) runs as it is; --first-frame picks the range."""
+    out = tmp_path / "7scenes"
+    proc = _run(seven_scenes_dir, "--predictor", "sensor", "--schemes", "sensor", "--out", out,
+                "--first-frame", 700, "--max-frames", 30)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _check_outputs(out, ["sensor"], 30, ate_bound=0.05)
+    first = (out / "sensor" / "trajectory.txt").read_text().split("\n")[0].split()
+    assert float(first[0]) == pytest.approx(700 / 30.0)  # frame i is at i / 30 s
+
+
 def test_run_tum_default_predictor_is_trust3r_with_its_niw_schemes(rpy_dir, tmp_path):
     out = tmp_path / "real_trust3r"
     proc = _run(rpy_dir, "--schemes", "conf,niw_epi", "--out", out, "--max-frames", 20)

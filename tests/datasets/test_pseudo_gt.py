@@ -14,7 +14,6 @@ from datasets.seven_scenes import SevenScenesSequence
 from datasets.synthetic import SyntheticConfig, generate_sequence
 from datasets.tum import TumSequence, read_file_list
 from tests.datasets.test_seven_scenes import SIZE, make_seven_scenes
-from tests.datasets.test_seven_scenes import redkitchen_dir as redkitchen_dir  # fixture
 
 TUM_DEPTH_SCALE = 5000.0
 
@@ -245,7 +244,8 @@ def test_leave_window_out_label_matches_synthetic_truth(synthetic_seq):
     assert np.median(np.abs(labels[5] - gt)[both]) < 0.015
 
 
-def test_real_seven_scenes_leave_window_out_labels(redkitchen_dir):
+def test_real_seven_scenes_leave_window_out_labels(seven_scenes_dir):
+    redkitchen_dir = seven_scenes_dir
     # Training-range labels of two frames at 160x120, fused from every 15th frame of
     # frames 0-299 outside +-15 frames of them.
     seq = SevenScenesSequence(redkitchen_dir, resize=(160, 120), max_frames=300)

@@ -20,7 +20,6 @@ from datasets.seven_scenes import (
     read_pose_file,
 )
 from datasets.tum import TumSequence
-from tests.conftest import DATA_ENV, shared_data_root
 from tests.datasets.test_tum import make_sequence
 
 SIZE = (64, 48)  # width, height of the tiny folders
@@ -284,15 +283,8 @@ def test_open_sequence_errors(tmp_path):
 REAL_COUNT = 1000
 
 
-@pytest.fixture(scope="module")
-def redkitchen_dir() -> Path:
-    path = shared_data_root() / "7scenes" / "redkitchen_first1000"
-    if not path.is_dir():
-        pytest.skip(f"7-Scenes redkitchen subset not found at {path} (set {DATA_ENV})")
-    return path
-
-
-def test_real_redkitchen_frames(redkitchen_dir):
+def test_real_redkitchen_frames(seven_scenes_dir):
+    redkitchen_dir = seven_scenes_dir
     seq = SevenScenesSequence(redkitchen_dir)
     assert len(seq) == REAL_COUNT and len(seq.groundtruth[0]) == REAL_COUNT
     assert seq.camera.K.tolist() == [[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]]

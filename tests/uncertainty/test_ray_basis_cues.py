@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -91,7 +90,6 @@ def test_pixel_cues_channels():
     depth[0, :, 35:] = 3.0  # a step
     z = depth.clone()
     z[depth == 0] = 2.0
-    K = torch.tensor([[50.0, 0, 25], [0, 50.0, 20], [0, 0, 1]])
     v, u = torch.meshgrid(torch.arange(40.0), torch.arange(50.0), indexing="ij")
     pts = torch.stack([(u - 25) / 50 * z[0], (v - 20) / 50 * z[0], z[0]], -1)[None]
     cues = pixel_cues(depth, z, pts)
