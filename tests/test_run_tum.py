@@ -61,8 +61,8 @@ def test_run_tum_on_a_seven_scenes_range(seven_scenes_dir, tmp_path):
                 "--first-frame", 700, "--max-frames", 30)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _check_outputs(out, ["sensor"], 30, ate_bound=0.05)
-    first = (out / "sensor" / "trajectory.txt").read_text().split("\n")[0].split()
-    assert float(first[0]) == pytest.approx(700 / 30.0)  # frame i is at i / 30 s
+    t, _ = read_trajectory(out / "sensor" / "trajectory.txt")
+    assert t[0] == pytest.approx(700 / 30.0)  # frame i is at i / 30 s
 
 
 def test_run_tum_default_predictor_is_trust3r_with_its_niw_schemes(rpy_dir, tmp_path):
