@@ -41,11 +41,12 @@ Data and labels:
   subset (frames 0-199, every 5th scored) and the 7-Scenes redkitchen held-out range
   (frames 700-999, every 5th scored). Labels are leave-window-out pseudo ground truth
   (``training.load_real_frames`` -> ``datasets.pseudo_gt.leave_window_out_depth``): the
-  depth of each scored frame is ray-cast from a TSDF fused (ground-truth poses) from every
-  10th frame of the same range that lies more than ``window`` (15) frames from the target,
-  so no frame's own sensor depth, nor that of its neighbours, is in its label, and the
-  labels of one range contain no depth from another. ``gt_depth`` is 0 where the fused
-  surface is not hit. The headline ``rows`` use the robust alignment: the labels carry
+  depth of each scored frame is ray-cast from a TSDF fused (ground-truth poses, 1 cm
+  voxels) from every 10th frame of the same range outside the target's block of up to 30
+  frames widened by ``window`` (15) frames each side, so no frame's own sensor depth, nor
+  that of its 15 neighbours each side, is in its label, and the labels of one range hold
+  no depth from another. Labels are cached in ``--real-cache``. ``gt_depth`` is 0 where
+  the fused surface is not hit. The headline ``rows`` use the robust alignment: the labels carry
   TSDF outliers and the hole-filled pixels carry the backbone's largest errors, either of
   which can drag an all-pixel fit. (The earlier labels fused the target's own depth into
   its TSDF, which rewards copying the sensor; that path is gone.)
