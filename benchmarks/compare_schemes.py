@@ -163,19 +163,28 @@ def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
     return sequence
 
 
-def make_seeded_predictor(name: str, seed: int):
-    """``(make_predictor(name, seed=seed), True)``, or ``(make_predictor(name), False)`` when
-    the predictor has no ``seed`` option (its factory rejects the keyword)."""
+def _option(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise SlamError(f"--predictor-option {text!r}: expected KEY=VALUE")
+    return key, value
+
+
+def make_seeded_predictor(name: str, seed: int, options: dict | None = None):
+    """``(make_predictor(name, seed=seed, **options), True)``, or
+    ``(make_predictor(name, **options), False)`` when the predictor has no ``seed`` option
+    (its factory rejects the keyword)."""
     from uncertainty.predictors import make_predictor
 
+    options = dict(options or {})
     try:
-        return make_predictor(name, seed=seed), True
+        return make_predictor(name, seed=seed, **options), True
     except (Trust3RError, TypeError) as exc:
         # Only "this factory takes no seed": any other failure (a missing checkpoint for
         # this seed, say) must not silently fall back to an unseeded predictor.
         if "unexpected keyword argument 'seed'" not in str(exc):
             raise
-    return make_predictor(name), False
+    return make_predictor(name, **options), False
 
 
 @dataclass(frozen=True)
@@ -200,6 +209,7 @@ def task_metadata(task: Task, args) -> dict:
     first, stop = _frame_range(task.spec, args.max_frames)
     return {"sequence": task.sequence, "folder": str(task.folder.resolve()),
             "frames": [first, stop], "seed": task.seed, "predictor": args.predictor,
+            "predictor_options": sorted(args.predictor_option),
             "resolution": args.resolution,
             "config": str(Path(args.config).resolve()) if args.config else None}
 
@@ -345,6 +355,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reference", required=True, help="scheme the others are divided by")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--predictor", default="trust3r", help="registered predictor name")
+    p.add_argument("--predictor-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="predictor option, repeatable (e.g. checkpoint_dir=DIR)")
     p.add_argument("--max-frames", type=int, help="at most N frames of each sequence")
     p.add_argument("--resolution", default="320x240", help="tracking resolution WxH")
     p.add_argument("--config", help="YAML/JSON pipeline configuration (unknown keys rejected)")
@@ -405,7 +417,8 @@ def run(args, *, command: str) -> int:
         sequences[name] = (spec, folder, open_spec(spec, folder=folder,
                                                    max_frames=args.max_frames,
                                                    resolution=resolution))
-    predictor, seeded = make_seeded_predictor(args.predictor, seeds[0])
+    options = dict(_option(text) for text in args.predictor_option)
+    predictor, seeded = make_seeded_predictor(args.predictor, seeds[0], options)
     if not seeded:
         log.warning("predictor %s has no seed option: --seeds ignored, one run per sequence",
                     args.predictor)
@@ -425,7 +438,7 @@ def run(args, *, command: str) -> int:
             skipped = task_done(task, schemes, meta)
             if not skipped:
                 if task.seed != current_seed:
-                    predictor, _ = make_seeded_predictor(args.predictor, task.seed)
+                    predictor, _ = make_seeded_predictor(args.predictor, task.seed, options)
                     current_seed = task.seed
                 factory = _postfix_factory(bar, task) if bar is not None else None
                 run_comparison(sequences[task.sequence][2], predictor, schemes, task.out,
