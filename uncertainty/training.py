@@ -102,12 +102,14 @@ class TrainingError(UncertaintyError):
 
 @dataclass(frozen=True, eq=False)
 class FrameSet:
-    """Synthetic RGB-D frames with ground truth, stacked in memory.
+    """RGB-D frames with ground truth (synthetic, or real with pseudo ground truth), stacked
+    in memory.
 
     Attributes:
         rgb: (N, H, W, 3) uint8 RGB.
         depth: (N, H, W) float32 sensor depth, metres, 0 = missing.
-        gt_depth: (N, H, W) float32 ground-truth first-surface depth, metres, 0 = none.
+        gt_depth: (N, H, W) float32 ground-truth first-surface depth (real frames: the
+            leave-window-out TSDF render), metres, 0 = none.
         K: (N, 3, 3) float32 intrinsics.
         material: (N, H, W) uint8 ``datasets.synthetic_scene.Material`` ids, or None.
         names: N strings "<sequence>/<index>".

@@ -98,16 +98,20 @@ def test_shipped_models_reproduce_the_manifest_check_metrics(manifest, check_fra
         assert got[key] == pytest.approx(want[key], rel=1e-3, abs=1e-5), key
     # Where the sensor measured, the refined points beat the raw sensor points.
     assert got["measured_mae"] < got["sensor_mae"]
-    feats = precompute_features(backbone, check_frames)
-    for kind in set(manifest["models"]) - {"backbone"}:
-        head, entry = load_head(kind)
-        cfg = entry["config"]
-        tc = HeadTrainConfig(kind=kind, head=HeadConfig(**cfg["head"]),
-                             ensemble_k=cfg["ensemble_k"],
+    feats = {}
+    for name in set(manifest["models"]) - {"backbone"}:
+        entry = manifest["models"][name]
+        kind, cfg = entry["kind"], entry["config"]
+        head_cfg = HeadConfig(**cfg["head"])
+        if head_cfg.fine_source not in feats:
+            feats[head_cfg.fine_source] = precompute_features(
+                backbone, check_frames, keep_fine=True, fine_source=head_cfg.fine_source)
+        head, _ = load_head(kind, seed=int(cfg.get("seed", 0)))
+        tc = HeadTrainConfig(kind=kind, head=head_cfg, ensemble_k=cfg["ensemble_k"],
                              niw_loss=NIWLossConfig(**cfg["niw_loss"]))
-        got = evaluate_head(kind, head, feats, tc)
+        got = evaluate_head(kind, head, feats[head_cfg.fine_source], tc)
         assert got["loss"] == pytest.approx(entry["check_metrics"]["loss"], rel=1e-3,
-                                            abs=1e-5), kind
+                                            abs=1e-5), name
 
 
 def _check_niw(pred, shape):
