@@ -19,6 +19,7 @@ import argparse
 import dataclasses
 import itertools
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -27,7 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-SEVEN = "/work/shared/data/7scenes/redkitchen_first1000"
+DATA = Path(os.environ.get("TRUST3R_DATA", str(REPO.parent / "shared" / "data")))
+SEVEN = str(DATA / "7scenes" / "redkitchen_first1000")
 DEFAULT_SEQUENCES = (f"{SEVEN}@0:300", f"{SEVEN}@300:600", "synthetic:1000:300")
 
 

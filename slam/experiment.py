@@ -191,6 +191,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
               "tracking_resolution": list(sequence.camera.width_height)
               if hasattr(sequence.camera, "width_height")
               else [int(first.points.shape[1]), int(first.points.shape[0])],
+              "default_scheme": uweights.default_scheme(first),
               **dict(metadata or {})}
     for scheme in schemes:
         cb = progress_factory(scheme, len(sequence)) if progress_factory else None
@@ -227,7 +228,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     columns = [tracking_fps if c == "tracking_fps" else c for c in TABLE_COLUMNS
                if any(c in r for r in results.values())]
     table = evaluation.results_table_markdown(results, columns=columns)
-    write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{table}\n")
+    note = ""
+    if header.get("default_scheme"):
+        note = (f"Default scheme of predictor `{header['predictor']}`: "
+                f"`{header['default_scheme']}` (`uncertainty.weights.DEFAULT_SCHEMES`).\n\n")
+    write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{note}{table}\n")
     if gt is not None and runs:
         from slam import plotting
 

@@ -63,7 +63,9 @@ class FrontendConfig:
     max_normal_angle_deg: float = 60.0  # association gate on normal compatibility
     interpolate: bool = True  # bilinear keyframe lookup at the sub-pixel projection
     interp_max_jump: float = 0.05  # relative depth spread of the 4 neighbours (edge test)
-    tangent_sigma: float = 0.02  # metres; association covariance in the tangent plane (0: off)
+    # metres; association covariance in the tangent plane (0: off). Chosen on the 7-Scenes
+    # training range (benchmarks/tuning/tracking.md): lowest mean ATE of 0.005-0.32 m.
+    tangent_sigma: float = 0.16
     # Shared absolute scale of every scheme's information (uncertainty.weights.
     # information_scale): the median per-axis precision of a frame's pairs is put at
     # info_sigma_ref^-2, so schemes differ only in relative weighting; 0 keeps each scheme's

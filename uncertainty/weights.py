@@ -545,7 +545,7 @@ def _niw_full(n, R, fp, fq, residual, *, readout, variant, sigma_floor):
     return _inv_rows(fused)
 
 
-def _student_t(n, R, fp, fq, residual):
+def _student_t(n, R, fp, fq, residual, *, sigma_floor):
     """Student-t IRLS weights from the NIW predictives (Lange et al., JASA 1989).
 
     Fields: ``kappa``, ``nu``, ``L``. Per point the predictive is t(nu_t, m, Sigma_t)
@@ -555,14 +555,17 @@ def _student_t(n, R, fp, fq, residual):
     tail dominates). With ``delta = r^T Sigma^-1 r`` for the given residual r, the EM /
     IRLS weight is ``w = (nu_t + 3) / (nu_t + delta)`` and ``info = w Sigma^-1``.
     ``residual=None`` means delta = 0, i.e. the weight at the mode, ``(nu_t + 3) / nu_t``.
-    Pairs with a non-finite residual are invalid.
+    Pairs with a non-finite residual are invalid. Option ``sigma_floor`` (metres, default
+    0) adds ``sigma_floor^2 I`` to each point's scale matrix, as for ``niw_full``.
     """
 
     def scale_rows(fields):
         nu_t = fields["nu"] - (niw.D - 1)
         return niw.psi_rows(fields["L"]) * ((fields["kappa"] + 1.0) / (fields["kappa"] * nu_t))
 
-    inv, ok = _inv_rows(_rotate_rows(R, scale_rows(fp)) + scale_rows(fq))
+    fused = _rotate_rows(R, scale_rows(fp)) + scale_rows(fq)
+    fused[:3] += 2.0 * sigma_floor**2  # packed rows 0-2 are the diagonal
+    inv, ok = _inv_rows(fused)
     nu_t = np.minimum(fp["nu"], fq["nu"]) - (niw.D - 1)
     if residual is None:
         delta = 0.0
@@ -589,6 +592,12 @@ def _hetero(n, R, fp, fq, residual):
 
 _NIW = ("kappa", "nu", "L")
 _NIW_OPTIONS = {"variant": "paper", "sigma_floor": 0.0}
+#: Default noise floor (metres) of the full-covariance schemes (``niw_full``, ``student_t``).
+#: The embedded heads' covariances are nearly rank-deficient (same-pixel labels constrain
+#: the error along the ray only), and inverting them over-trusts their thin directions; a
+#: floor of 0.01 m had the lowest mean ATE of {0, 0.001, 0.003, 0.01} on the 7-Scenes
+#: training range (``benchmarks/tuning/sigma_floor.md``). The isotropic schemes keep 0.
+FULL_SIGMA_FLOOR = 0.01
 SCHEMES: Mapping[str, Scheme] = MappingProxyType(
     {
         s.name: s
@@ -605,12 +614,42 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
             Scheme("niw_alea", _NIW, _NIW_OPTIONS, _make_niw_isotropic("aleatoric")),
             Scheme("niw_epi", _NIW, _NIW_OPTIONS, _make_niw_isotropic("epistemic")),
             Scheme("niw_total", _NIW, _NIW_OPTIONS, _make_niw_isotropic("total")),
-            Scheme("niw_full", _NIW, {"readout": "total", **_NIW_OPTIONS}, _niw_full),
-            Scheme("student_t", _NIW, {}, _student_t, uses_residual=True),
+            Scheme("niw_full", _NIW, {"readout": "total", **_NIW_OPTIONS,
+                                      "sigma_floor": FULL_SIGMA_FLOOR}, _niw_full),
+            Scheme("student_t", _NIW, {"sigma_floor": FULL_SIGMA_FLOOR}, _student_t,
+                   uses_residual=True),
             Scheme("hetero", (("cov", "var"),), {}, _hetero),
         )
     }
 )
+
+
+#: The scheme a prediction is tracked with when the user names none, by the fields it
+#: carries (first match wins). ``niw_epi`` for NIW predictions was chosen on training data
+#: only (the 7-Scenes training range and a synthetic training seed), before any test run:
+#: it had the lowest mean ATE ratio to ``conf`` of the NIW schemes there
+#: (``benchmarks/protocol/train_select/compare.md``); the paper ranks by the same readout.
+DEFAULT_SCHEMES: tuple[tuple[tuple[str, ...], str], ...] = (
+    (_NIW, "niw_epi"),
+    (("cov",), "hetero"),
+    (("var",), "hetero"),
+    (("conf",), "conf"),
+    ((), "sensor"),
+)
+
+
+def default_scheme(prediction) -> str:
+    """The default weighting scheme of ``prediction`` (an object or mapping with the
+    ``POINT_FIELDS`` it provides set, others None or absent); see ``DEFAULT_SCHEMES``."""
+    def has(name):
+        value = (prediction.get(name) if isinstance(prediction, Mapping)
+                 else getattr(prediction, name, None))
+        return value is not None
+
+    for fields, scheme in DEFAULT_SCHEMES:
+        if all(has(f) for f in fields):
+            return scheme
+    raise AssertionError("unreachable: the last rule needs no field")
 
 
 # --------------------------------------------------------------------------- validity

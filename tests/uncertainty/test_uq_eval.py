@@ -195,6 +195,8 @@ def _perturbed_seed_dir(tmp_path):
     folder = tmp_path / "ck"
     folder.mkdir()
     manifest = json.loads((DEFAULT_CHECKPOINT_DIR / "manifest.json").read_text())
+    for name in [n for n in manifest["models"] if n.startswith("trust3r_seed")]:
+        del manifest["models"][name]  # the shipped seeds are replaced below
     for entry in manifest["models"].values():
         (folder / entry["file"]).symlink_to(DEFAULT_CHECKPOINT_DIR / entry["file"])
     base = manifest["models"]["trust3r"]

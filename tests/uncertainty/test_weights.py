@@ -98,7 +98,7 @@ def test_niw_isotropic_equals_full_when_covariances_are_isotropic():
     for p in (pp, pq):
         p["L"] = rng.uniform(0.01, 0.1, size=20)[:, None, None] * np.eye(3)
     a = W.compute("niw_total", _rot(7), pp, pq)
-    b = W.compute("niw_full", _rot(7), pp, pq, readout="total")
+    b = W.compute("niw_full", _rot(7), pp, pq, readout="total", sigma_floor=0.0)
     np.testing.assert_allclose(a.info, b.info, rtol=1e-9, atol=1e-9 * b.info.max())
 
 
@@ -108,7 +108,7 @@ def test_student_t_weights_match_formula(with_residual):
     n = 80
     pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(9)
     r = rng.normal(scale=0.3, size=(n, 3)) if with_residual else None
-    res = W.compute("student_t", R, pp, pq, residual=r)
+    res = W.compute("student_t", R, pp, pq, residual=r, sigma_floor=0.0)
     St = [((p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 2)))[:, None, None] * _psi(p["L"])
           for p in (pp, pq)]
     Sigma = R @ St[0] @ R.T + St[1]
@@ -122,6 +122,30 @@ def test_student_t_weights_match_formula(with_residual):
     np.testing.assert_allclose(res.info, ref, rtol=1e-8)
     if with_residual:  # outliers are down-weighted relative to the mode
         assert np.all(w < (nu_t + 3) / nu_t)
+
+
+def test_student_t_sigma_floor_adds_to_each_scale_matrix():
+    rng = np.random.default_rng(18)
+    n, floor = 40, 0.02
+    pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(19)
+    res = W.compute("student_t", R, pp, pq, residual=None, sigma_floor=floor)
+    St = [((p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 2)))[:, None, None] * _psi(p["L"])
+          + floor**2 * np.eye(3) for p in (pp, pq)]
+    nu_t = np.minimum(pp["nu"], pq["nu"]) - 2
+    ref = ((nu_t + 3) / nu_t)[:, None, None] * np.linalg.inv(R @ St[0] @ R.T + St[1])
+    np.testing.assert_allclose(res.info, ref, rtol=1e-8)
+
+
+def test_default_scheme_follows_the_fields_a_prediction_carries():
+    rng = np.random.default_rng(20)
+    niw_fields = _niw_pred(rng, 4)
+    assert W.default_scheme(niw_fields) == "niw_epi"
+    assert W.default_scheme({"points": niw_fields["points"], "conf": niw_fields["conf"]}) \
+        == "conf"
+    assert W.default_scheme({"points": niw_fields["points"], "var": np.ones(4)}) == "hetero"
+    assert W.default_scheme({"points": niw_fields["points"]}) == "sensor"
+    for _, scheme in W.DEFAULT_SCHEMES:
+        assert scheme in W.SCHEMES
 
 
 def test_conf_scheme_is_geometric_mean_with_threshold():
