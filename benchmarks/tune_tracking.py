@@ -103,8 +103,9 @@ def main(argv=None) -> int:
             lines.append(f"| {name} | {tangent:g} | {scale:g} | "
                          + " | ".join(f"{vals.get(s, np.nan):.4f}" for s in schemes) + " |")
     table = "\n".join(lines)
-    (out / "tuning.md").write_text(f"# Tracking sensitivity (ATE RMSE, m; training data)\n\n"
-                                   f"`python benchmarks/tune_tracking.py {' '.join(argv or sys.argv[1:])}`\n\n{table}\n")
+    command = "python benchmarks/tune_tracking.py " + " ".join(argv or sys.argv[1:])
+    (out / "tuning.md").write_text("# Tracking sensitivity (ATE RMSE, m; training data)\n\n"
+                                   f"`{command}`\n\n{table}\n")
     print(table)
     return 0
 

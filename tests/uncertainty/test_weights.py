@@ -45,7 +45,7 @@ def _total_ref(p):
 def test_niw_full_equals_linalg_inverse_of_fused_covariance(n):
     rng = np.random.default_rng(0)
     pp, pq, R = _niw_pred(rng, n), _niw_pred(rng, n), _rot(1)
-    res = W.compute("niw_full", R, pp, pq)
+    res = W.compute("niw_full", R, pp, pq, sigma_floor=0.0)
     ref = np.linalg.inv(R @ _total_ref(pp) @ R.T + _total_ref(pq))
     assert res.valid.all()
     np.testing.assert_allclose(res.info, ref, rtol=1e-8, atol=1e-10 * np.abs(ref).max())
@@ -58,7 +58,8 @@ def test_niw_full_readouts_and_public_code_variant(readout):
     pp, pq, R = _niw_pred(rng, 40), _niw_pred(rng, 40), _rot(3)
     dp = niw.decompose(pp["kappa"], pp["nu"], pp["L"], "public_code")
     dq = niw.decompose(pq["kappa"], pq["nu"], pq["L"], "public_code")
-    res = W.compute("niw_full", R, pp, pq, readout=readout, variant="public_code")
+    res = W.compute("niw_full", R, pp, pq, readout=readout, variant="public_code",
+                    sigma_floor=0.0)
     ref = np.linalg.inv(R @ dp[readout] @ R.T + dq[readout])
     np.testing.assert_allclose(res.info, ref, rtol=1e-8)
 
