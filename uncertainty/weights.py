@@ -353,15 +353,42 @@ def _sensor_cov_rows(
         inv_n2 = 1.0 / (x * x + y * y + z * z)
     var_lat = (z * (sigma_px / f)) ** 2
     var_axial = (axial_coeff * z * z) ** 2 + axial_floor**2
+    return _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat), ok
+
+
+def _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat) -> np.ndarray:
+    """Packed rows (6, N) of ``var_axial d d^T + var_lat (I - d d^T)``, d = p / |p|."""
     k = (var_axial - var_lat) * inv_n2  # (sigma_axial^2 - sigma_lat^2) / |p|^2
-    s = np.empty((6,) + x.shape)
+    s = np.empty((6,) + np.shape(x))
     s[0] = var_lat + k * x * x
     s[1] = var_lat + k * y * y
     s[2] = var_lat + k * z * z
     s[3] = k * x * y
     s[4] = k * x * z
     s[5] = k * y * z
-    return s, ok
+    return s
+
+
+def _axial_rows(points: np.ndarray, cov: np.ndarray, *, sigma_floor: float, f: float,
+                sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ray-aligned packed rows (6, N) from NIW covariance rows ``cov`` (6, N) at ``points``
+    (3, N): axial variance ``1 / (d^T (S + floor^2 I)^-1 d)`` -- the precision along the ray,
+    the part of S that same-pixel labels identify -- and the ``sensor`` scheme's lateral
+    variance ``(z sigma_px / f)^2 + floor^2``."""
+    x, y, z = points
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        ok = np.isfinite(x + y + z) & (z > 0)
+        if not np.all(ok):
+            x, y, z = np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 1.0)
+        inv_n2 = 1.0 / (x * x + y * y + z * z)
+        reg = np.array(cov, dtype=np.float64, copy=True)
+        reg[:3] += sigma_floor**2
+        inv, inv_ok = _inv_rows(reg)
+        prec = _quad_rows(inv, np.stack([x, y, z])) * inv_n2
+        ok &= inv_ok & np.isfinite(prec) & (prec > 0)
+        var_axial = np.divide(1.0, prec, out=np.ones_like(prec), where=ok)
+    var_lat = (z * (sigma_px / f)) ** 2 + sigma_floor**2
+    return _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat), ok
 
 
 def sensor_covariance(
@@ -545,6 +572,59 @@ def _niw_full(n, R, fp, fq, residual, *, readout, variant, sigma_floor):
     return _inv_rows(fused)
 
 
+def _niw_axial(n, R, fp, fq, residual, *, readout, variant, sigma_floor, f, sigma_px):
+    """Trust3R information with a ray-aligned covariance: ``W = (R A_p R^T + A_q)^-1``.
+
+    Fields: ``points``, ``kappa``, ``nu``, ``L``. A point's A has the NIW readout's
+    precision along its viewing ray d (axial variance ``1 / (d^T S^-1 d)``, S the
+    ``readout`` covariance as in ``niw_full``, regularised by ``sigma_floor^2 I``) and the
+    ``sensor`` scheme's lateral variance ``(z sigma_px / f)^2`` (+ ``sigma_floor^2``).
+    Why: the heads learn from same-pixel labels, whose error lies along the ray, so only
+    the axial part of S is identified; the learned lateral part is near-degenerate, and
+    inverting it (``niw_full``) over-trusts its thin directions.
+    """
+    if readout not in niw.READOUTS:
+        raise UnknownNameError("NIW readout", readout, niw.READOUTS)
+    dp, dq = _niw_decompositions(fp, fq, variant)
+    opts = {"sigma_floor": sigma_floor, "f": f, "sigma_px": sigma_px}
+    ap, okp = _axial_rows(fp["points"], np.moveaxis(dp.packed(readout), -1, 0), **opts)
+    aq, okq = _axial_rows(fq["points"], np.moveaxis(dq.packed(readout), -1, 0), **opts)
+    info, ok = _inv_rows(_rotate_rows(R, ap) + aq)
+    return info, ok & okp & okq
+
+
+def _student_t_rows(fields) -> np.ndarray:
+    """Packed predictive scale rows (6, N) of the NIW Student-t, Psi (kappa+1)/(kappa nu_t)."""
+    nu_t = fields["nu"] - (niw.D - 1)
+    return niw.psi_rows(fields["L"]) * ((fields["kappa"] + 1.0) / (fields["kappa"] * nu_t))
+
+
+def _student_t_irls(inv, ok, fp, fq, residual):
+    """Scale ``inv`` (the inverse pair scale) by the Student-t IRLS weight."""
+    nu_t = np.minimum(fp["nu"], fq["nu"]) - (niw.D - 1)
+    if residual is None:
+        delta = 0.0
+    else:
+        r_ok = np.isfinite(residual[0] + residual[1] + residual[2])
+        ok = ok & r_ok
+        delta = _quad_rows(inv, np.where(r_ok, residual, 0.0))
+    inv *= (nu_t + 3.0) / (nu_t + delta)
+    return inv, ok
+
+
+def _student_t_axial(n, R, fp, fq, residual, *, sigma_floor, f, sigma_px):
+    """``student_t`` with each point's scale matrix made ray-aligned as in ``niw_axial``.
+
+    Fields: ``points``, ``kappa``, ``nu``, ``L``. Options as ``niw_axial``'s (no readout:
+    the predictive scale matrix is used).
+    """
+    opts = {"sigma_floor": sigma_floor, "f": f, "sigma_px": sigma_px}
+    ap, okp = _axial_rows(fp["points"], _student_t_rows(fp), **opts)
+    aq, okq = _axial_rows(fq["points"], _student_t_rows(fq), **opts)
+    inv, ok = _inv_rows(_rotate_rows(R, ap) + aq)
+    return _student_t_irls(inv, ok & okp & okq, fp, fq, residual)
+
+
 def _student_t(n, R, fp, fq, residual, *, sigma_floor):
     """Student-t IRLS weights from the NIW predictives (Lange et al., JASA 1989).
 
@@ -559,22 +639,10 @@ def _student_t(n, R, fp, fq, residual, *, sigma_floor):
     0) adds ``sigma_floor^2 I`` to each point's scale matrix, as for ``niw_full``.
     """
 
-    def scale_rows(fields):
-        nu_t = fields["nu"] - (niw.D - 1)
-        return niw.psi_rows(fields["L"]) * ((fields["kappa"] + 1.0) / (fields["kappa"] * nu_t))
-
-    fused = _rotate_rows(R, scale_rows(fp)) + scale_rows(fq)
+    fused = _rotate_rows(R, _student_t_rows(fp)) + _student_t_rows(fq)
     fused[:3] += 2.0 * sigma_floor**2  # packed rows 0-2 are the diagonal
     inv, ok = _inv_rows(fused)
-    nu_t = np.minimum(fp["nu"], fq["nu"]) - (niw.D - 1)
-    if residual is None:
-        delta = 0.0
-    else:
-        r_ok = np.isfinite(residual[0] + residual[1] + residual[2])
-        ok = ok & r_ok
-        delta = _quad_rows(inv, np.where(r_ok, residual, 0.0))
-    inv *= (nu_t + 3.0) / (nu_t + delta)
-    return inv, ok
+    return _student_t_irls(inv, ok, fp, fq, residual)
 
 
 def _hetero(n, R, fp, fq, residual):
@@ -598,6 +666,9 @@ _NIW_OPTIONS = {"variant": "paper", "sigma_floor": 0.0}
 #: floor of 0.01 m had the lowest mean ATE of {0, 0.001, 0.003, 0.01} on the 7-Scenes
 #: training range (``benchmarks/tuning/sigma_floor.md``). The isotropic schemes keep 0.
 FULL_SIGMA_FLOOR = 0.01
+#: Options of the ray-aligned schemes: the ``sensor`` scheme's lateral model (f, sigma_px)
+#: and a 1 mm regularising floor (not tuned).
+_AXIAL_OPTIONS = {"sigma_floor": 0.001, "f": 525.0, "sigma_px": 0.5}
 SCHEMES: Mapping[str, Scheme] = MappingProxyType(
     {
         s.name: s
@@ -618,6 +689,10 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
                                       "sigma_floor": FULL_SIGMA_FLOOR}, _niw_full),
             Scheme("student_t", _NIW, {"sigma_floor": FULL_SIGMA_FLOOR}, _student_t,
                    uses_residual=True),
+            Scheme("niw_axial", ("points",) + _NIW,
+                   {"readout": "total", "variant": "paper", **_AXIAL_OPTIONS}, _niw_axial),
+            Scheme("student_t_axial", ("points",) + _NIW, dict(_AXIAL_OPTIONS),
+                   _student_t_axial, uses_residual=True),
             Scheme("hetero", (("cov", "var"),), {}, _hetero),
         )
     }

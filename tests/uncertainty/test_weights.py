@@ -137,6 +137,48 @@ def test_student_t_sigma_floor_adds_to_each_scale_matrix():
     np.testing.assert_allclose(res.info, ref, rtol=1e-8)
 
 
+def _axial_ref(points, S, floor, f=525.0, sigma_px=0.5):
+    d = points / np.linalg.norm(points, axis=1, keepdims=True)
+    prec = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + floor**2 * np.eye(3)), d)
+    lat = (points[:, 2] * sigma_px / f) ** 2 + floor**2
+    dd = d[:, :, None] * d[:, None, :]
+    return (1 / prec)[:, None, None] * dd + lat[:, None, None] * (np.eye(3) - dd)
+
+
+def test_niw_axial_keeps_the_precision_along_the_ray_and_the_sensor_lateral():
+    rng = np.random.default_rng(21)
+    n, R = 60, _rot(22)
+    pp, pq = _niw_pred(rng, n), _niw_pred(rng, n)
+    res = W.compute("niw_axial", R, pp, pq)
+    Ap = _axial_ref(pp["points"], _total_ref(pp), 0.001)
+    Aq = _axial_ref(pq["points"], _total_ref(pq), 0.001)
+    np.testing.assert_allclose(res.info, np.linalg.inv(R @ Ap @ R.T + Aq), rtol=1e-7)
+    # A covariance that is already ray-aligned with the sensor's lateral variance is kept:
+    # the scheme then equals niw_full on it.
+    d = pp["points"] / np.linalg.norm(pp["points"], axis=1, keepdims=True)
+    lat = (pp["points"][:, 2] * 0.5 / 525.0) ** 2
+    ax = rng.uniform(1e-5, 1e-3, n)
+    S = ax[:, None, None] * d[:, :, None] * d[:, None, :] + lat[:, None, None] * (
+        np.eye(3) - d[:, :, None] * d[:, None, :])
+    A = _axial_ref(pp["points"], S, 0.0)
+    np.testing.assert_allclose(A, S, rtol=1e-9, atol=1e-15)
+
+
+def test_student_t_axial_is_student_t_on_ray_aligned_scales():
+    rng = np.random.default_rng(23)
+    n, R = 50, _rot(24)
+    pp, pq = _niw_pred(rng, n), _niw_pred(rng, n)
+    r = rng.normal(scale=0.05, size=(n, 3))
+    res = W.compute("student_t_axial", R, pp, pq, residual=r)
+    St = [_axial_ref(p["points"], ((p["kappa"] + 1) / (p["kappa"] * (p["nu"] - 2)))[:, None, None]
+                     * _psi(p["L"]), 0.001) for p in (pp, pq)]
+    Sigma = R @ St[0] @ R.T + St[1]
+    nu_t = np.minimum(pp["nu"], pq["nu"]) - 2
+    delta = np.einsum("ni,ni->n", r, np.linalg.solve(Sigma, r[..., None])[..., 0])
+    ref = ((nu_t + 3) / (nu_t + delta))[:, None, None] * np.linalg.inv(Sigma)
+    np.testing.assert_allclose(res.info, ref, rtol=1e-7)
+
+
 def test_default_scheme_follows_the_fields_a_prediction_carries():
     rng = np.random.default_rng(20)
     niw_fields = _niw_pred(rng, 4)
@@ -215,7 +257,7 @@ def test_frame_rotation_leaves_whitened_residual_norms_unchanged():
 
     pp2, pq2, R2, r2 = rotate(pp, A), rotate(pq, B), B @ R @ A.T, r @ B.T
     for scheme in ("uniform", "conf", "niw_alea", "niw_epi", "niw_total", "niw_full",
-                   "student_t", "hetero"):
+                   "student_t", "hetero"):  # not sensor/axial: they depend on the ray
         a = W.compute(scheme, R, pp, pq, residual=r)
         b = W.compute(scheme, R2, pp2, pq2, residual=r2)
         ea = np.einsum("ni,nij,nj->n", r, a.info, r)
@@ -249,7 +291,9 @@ def test_invalid_and_non_finite_inputs_give_zero_weight_never_nan(scheme):
     field_bad = {"uniform": [0, 1], "conf": [0, 1, 2], "sensor": [0, 1, 12],
                  "niw_alea": [0, 1, 3, 4, 5, 6, 7], "niw_epi": [0, 1, 3, 4, 5, 6, 7],
                  "niw_total": [0, 1, 3, 4, 5, 6, 7], "niw_full": [0, 1, 3, 4, 5, 6, 7],
-                 "student_t": [0, 1, 3, 4, 5, 6, 7, 11], "hetero": [0, 1, 9, 10]}[scheme]
+                 "student_t": [0, 1, 3, 4, 5, 6, 7, 11], "hetero": [0, 1, 9, 10],
+                 "niw_axial": [0, 1, 3, 4, 5, 6, 7, 12],
+                 "student_t_axial": [0, 1, 3, 4, 5, 6, 7, 11, 12]}[scheme]
     with np.errstate(all="raise"):  # no hidden floating-point warnings either
         res = W.compute(scheme, R, pp, pq, residual=r)
     expect_valid = np.ones(n, dtype=bool)
@@ -371,7 +415,8 @@ def test_validity_mask_and_prediction_sample_layout():
 
 def test_scheme_registry_documents_each_scheme():
     assert set(W.SCHEMES) == {"uniform", "conf", "sensor", "niw_alea", "niw_epi",
-                              "niw_total", "niw_full", "student_t", "hetero"}
+                              "niw_total", "niw_full", "student_t", "hetero", "niw_axial",
+                              "student_t_axial"}
     for name, scheme in W.SCHEMES.items():
         assert scheme.name == name and len(scheme.__doc__) > 80
         assert isinstance(scheme.fields, tuple)
