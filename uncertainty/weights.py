@@ -700,12 +700,13 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
 
 
 #: The scheme a prediction is tracked with when the user names none, by the fields it
-#: carries (first match wins). ``niw_epi`` for NIW predictions was chosen on training data
-#: only (the 7-Scenes training range and a synthetic training seed), before any test run:
-#: it had the lowest mean ATE ratio to ``conf`` of the NIW schemes there
-#: (``benchmarks/protocol/train_select/compare.md``); the paper ranks by the same readout.
+#: carries (first match wins). ``niw_axial`` for NIW predictions was chosen on training
+#: data only (7-Scenes redkitchen 0-299 and 300-599, synthetic training seed 1000), with
+#: the tracking configuration frozen and before any test run: it had the lowest geometric
+#: mean ATE ratio to ``conf`` of every scheme there, 0.96
+#: (``benchmarks/protocol/train_select/compare.md``).
 DEFAULT_SCHEMES: tuple[tuple[tuple[str, ...], str], ...] = (
-    (_NIW, "niw_epi"),
+    (("points",) + _NIW, "niw_axial"),
     (("cov",), "hetero"),
     (("var",), "hetero"),
     (("conf",), "conf"),

@@ -182,7 +182,7 @@ def test_student_t_axial_is_student_t_on_ray_aligned_scales():
 def test_default_scheme_follows_the_fields_a_prediction_carries():
     rng = np.random.default_rng(20)
     niw_fields = _niw_pred(rng, 4)
-    assert W.default_scheme(niw_fields) == "niw_epi"
+    assert W.default_scheme(niw_fields) == "niw_axial"
     assert W.default_scheme({"points": niw_fields["points"], "conf": niw_fields["conf"]}) \
         == "conf"
     assert W.default_scheme({"points": niw_fields["points"], "var": np.ones(4)}) == "hetero"
