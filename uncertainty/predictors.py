@@ -27,7 +27,7 @@ import numpy as np
 from datasets.camera import unproject
 from datasets.frame import Frame
 from uncertainty.errors import UncertaintyError, UnknownNameError
-from uncertainty.prediction import POINT_FIELDS, Prediction
+from uncertainty.prediction import POINT_FIELDS, Prediction, value_violations
 
 log = logging.getLogger(__name__)
 
@@ -125,7 +125,11 @@ class NpzPredictor:
     - ``measured`` (H, W) bool (optional): pixels resting on a sensor depth measurement
       (the tracker leaves out valid points that are not, e.g. hole fills)
 
-    Unknown keys are rejected so a misspelt field is not silently ignored.
+    Unknown keys are rejected so a misspelt field is not silently ignored. Shapes, dtypes
+    and values are checked on load (``predict``): at every valid pixel the points are finite
+    with z > 0, conf >= 1, kappa > 0, nu > 4, L lower triangular with a positive diagonal,
+    var > 0, cov symmetric, all finite (``uncertainty.prediction.value_violations``);
+    values at invalid pixels are not read.
     """
 
     name = "npz"
@@ -148,43 +152,94 @@ class NpzPredictor:
         )
 
     def predict(self, frame: Frame) -> Prediction:
+        """The ``Prediction`` stored for ``frame``, checked for shapes and values.
+
+        Raises:
+            PredictorError: a missing or unreadable file, an unknown or missing key, a wrong
+                shape or dtype, or values that break a rule of ``value_violations`` at
+                pixels that are valid (the ``valid`` array, or by default the finite points
+                with z > 0; values at invalid pixels are not checked). The message names
+                the file, the key, the rule and how many pixels break it.
+        """
         path = self._path_for(frame)
+        where = f"npz predictor: {path}"
         try:
             with np.load(path, allow_pickle=False) as data:
                 arrays = {k: np.asarray(data[k]) for k in data.files}
         except (OSError, ValueError, zipfile.BadZipFile) as exc:
-            raise PredictorError(f"{path}: cannot read npz ({exc})") from exc
+            raise PredictorError(f"{where}: cannot read npz ({exc})") from exc
         allowed = set(POINT_FIELDS) | {"valid", "measured"}
         unknown = sorted(set(arrays) - allowed)
         if unknown:
             raise PredictorError(
-                f"{path}: unknown keys {unknown}; allowed: {', '.join(sorted(allowed))}"
+                f"{where}: unknown keys {unknown}; allowed: {', '.join(sorted(allowed))}"
             )
         if "points" not in arrays:
-            raise PredictorError(f"{path}: missing required key 'points'")
+            raise PredictorError(f"{where}: missing required key 'points'")
         niw = [k for k in ("kappa", "nu", "L") if k in arrays]
         if niw and len(niw) != 3:
-            raise PredictorError(f"{path}: NIW needs kappa, nu and L together, got {niw}")
-        points = arrays["points"].astype(np.float32)
-        if points.shape[:2] != frame.depth.shape:
-            raise PredictorError(
-                f"{path}: points of shape {points.shape} do not match the frame's "
-                f"{frame.depth.shape} resolution"
-            )
-        valid = arrays.get("valid")
-        finite = np.isfinite(points).all(axis=-1) & (points[..., 2] > 0)
-        valid = finite if valid is None else (valid.astype(bool) & finite)
-        fields = {
-            k: arrays[k].astype(np.float32) for k in POINT_FIELDS if k in arrays and k != "points"
-        }
-        measured = arrays.get("measured")
-        if measured is not None:
-            measured = measured.astype(bool)
+            raise PredictorError(f"{where}: NIW needs kappa, nu and L together, got {niw}")
+        hw = tuple(frame.depth.shape)
+        fields = {k: self._field(where, k, arrays[k], hw) for k in POINT_FIELDS if k in arrays}
+        points = fields.pop("points")
+        masks = {k: self._mask(where, k, arrays[k], hw)
+                 for k in ("valid", "measured") if k in arrays}
+        if "valid" in masks:
+            valid = masks["valid"]
+            self._check_values(where, "points", points, valid)
+        else:  # the default validity: every point that passes the points rules
+            valid = ~np.logical_or.reduce([bad for bad, _ in value_violations("points", points)])
+        for name, value in fields.items():
+            self._check_values(where, name, value, valid)
+        if "L" in fields:  # upper entries within the tolerance: make them exactly 0
+            fields["L"] = np.tril(fields["L"])
+        if "cov" in fields:  # asymmetry within the tolerance: make it exactly symmetric
+            fields["cov"] = 0.5 * (fields["cov"] + np.swapaxes(fields["cov"], -1, -2))
         try:
-            return Prediction(points=points, valid=valid, source=self.name, measured=measured,
-                              **fields)
+            return Prediction(points=points, valid=valid, source=self.name,
+                              measured=masks.get("measured"), **fields)
         except UncertaintyError as exc:
-            raise PredictorError(f"{path}: {exc}") from exc
+            raise PredictorError(f"{where}: {exc}") from exc
+
+    @staticmethod
+    def _field(where: str, name: str, value: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
+        """``value`` as float32 after checking its dtype and its (H, W, ...) shape."""
+        expected = hw + POINT_FIELDS[name]
+        if value.dtype.kind not in "biuf":
+            raise PredictorError(
+                f"{where}: {name!r}: expected a real-valued array, got dtype {value.dtype}"
+            )
+        if value.shape != expected:
+            raise PredictorError(
+                f"{where}: {name!r}: expected shape {expected}, got {value.shape} (the frame "
+                f"is {hw[1]}x{hw[0]})"
+            )
+        return value.astype(np.float32)
+
+    @staticmethod
+    def _mask(where: str, name: str, value: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
+        """A checked (H, W) bool mask: bool dtype, or numbers that are all 0 or 1."""
+        if value.shape != hw:
+            raise PredictorError(f"{where}: {name!r}: expected shape {hw}, got {value.shape}")
+        if value.dtype == bool:
+            return value
+        if value.dtype.kind not in "biuf" or not np.isin(value, (0, 1)).all():
+            raise PredictorError(
+                f"{where}: {name!r}: expected a bool array (or only 0 and 1), got dtype "
+                f"{value.dtype}" + (" with other values" if value.dtype.kind in "biuf" else "")
+            )
+        return value.astype(bool)
+
+    @staticmethod
+    def _check_values(where: str, name: str, value: np.ndarray, valid: np.ndarray) -> None:
+        """Raise on the first rule of ``value_violations`` that a valid pixel breaks."""
+        for bad, what in value_violations(name, value):
+            count = int(np.count_nonzero(bad & valid))
+            if count:
+                raise PredictorError(
+                    f"{where}: {name!r}: {count} valid pixel{'s' if count != 1 else ''} "
+                    f"with {what}"
+                )
 
 
 PredictorFactory = Callable[..., Predictor]

@@ -843,6 +843,43 @@ class WeightResult:
         return int(self.weight.shape[0])
 
 
+#: Numeric scheme options that must be > 0 and >= 0 (every numeric option must be finite).
+_POSITIVE_OPTIONS = frozenset({"sigma0", "f", "sigma_px"})
+_NON_NEGATIVE_OPTIONS = frozenset({"sigma_floor", "axial_floor", "axial_coeff", "conf_min"})
+
+
+def _check_options(scheme: str, defaults: Mapping[str, object], options: Mapping) -> None:
+    """Type and range of the caller's ``options`` of ``scheme`` (names already known).
+
+    String options (``readout``, ``variant``) are left to the scheme, which lists the
+    valid names; boolean ones must be booleans; numeric ones finite real numbers, with
+    ``_POSITIVE_OPTIONS`` > 0 and ``_NON_NEGATIVE_OPTIONS`` >= 0.
+    """
+    for name, value in options.items():
+        default = defaults[name]
+        where = f"scheme {scheme!r}: option {name!r}"
+        if isinstance(default, str):
+            continue
+        if isinstance(default, bool):
+            if not isinstance(value, (bool, np.bool_)):
+                raise UncertaintyError(f"{where} must be True or False, got {value!r}")
+            continue
+        number = None
+        if not isinstance(value, (str, bytes, bool, np.bool_)) and np.ndim(value) == 0:
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                number = None
+        if number is None:
+            raise UncertaintyError(f"{where} must be a real number, got {value!r}")
+        if not np.isfinite(number):
+            raise UncertaintyError(f"{where} must be finite, got {number!r}")
+        if name in _POSITIVE_OPTIONS and not number > 0:
+            raise UncertaintyError(f"{where} = {number!r} (must be > 0)")
+        if name in _NON_NEGATIVE_OPTIONS and not number >= 0:
+            raise UncertaintyError(f"{where} = {number!r} (must be >= 0)")
+
+
 def compute(
     scheme: str,
     R_i_j: np.ndarray,
@@ -864,7 +901,9 @@ def compute(
         normalise: None, or a ``NORMALISE_MODES`` entry: divide info and weight by the
             mean / max / median weight of the valid pairs (relative weighting kept).
         **options: the scheme's options (``SCHEMES[scheme].options`` lists them with their
-            defaults); an unknown option raises.
+            defaults); an unknown option raises, so does a numeric one that is not finite or
+            out of range (sigma0, f, sigma_px > 0; sigma_floor, axial_floor, axial_coeff,
+            conf_min >= 0).
 
     Returns:
         ``WeightResult``; invalid pairs have zero info and weight and ``valid`` False.
@@ -877,10 +916,23 @@ def compute(
         raise UncertaintyError(
             f"scheme {scheme!r}: unknown option(s) {sorted(unknown)}; valid: {sorted(sch.options)}"
         )
+    _check_options(scheme, sch.options, options)
     if normalise is not None and normalise not in NORMALISE_MODES:
         raise UnknownNameError("normalisation mode", normalise, NORMALISE_MODES)
     opts = {**sch.options, **options}
-    R = _check_rotation(R_i_j)
+    for which, pred in (("pred_p", pred_p), ("pred_q", pred_q)):
+        if not isinstance(pred, Mapping):
+            raise UncertaintyError(
+                f"{which}: expected a mapping of per-point fields (e.g. "
+                f"Prediction.sample(v, u)), got {type(pred).__name__}"
+            )
+    try:
+        R = np.asarray(R_i_j, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UncertaintyError(
+            f"R_i_j: expected a finite (3, 3) rotation, got {type(R_i_j).__name__}"
+        ) from None
+    R = _check_rotation(R)
 
     needed = list(sch.resolve_fields(pred_p, pred_q))
     if scheme == "sensor" and opts["use_cov"] and "cov" in pred_p and "cov" in pred_q:

@@ -8,6 +8,8 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from uncertainty import niw
@@ -456,3 +458,117 @@ def test_information_scale_puts_the_median_per_axis_precision_at_the_reference()
         W.information_scale(info, sigma_ref=0.0)
     with pytest.raises(UncertaintyError, match=r"\(N, 3, 3\)"):
         W.information_scale(np.eye(3), sigma_ref=0.01)
+
+
+# ------------------------------------------------ compute: options and inputs checked up front
+
+#: (scheme, option): every numeric option of every scheme, with its rule.
+_POSITIVE = [(s, o) for s, sch in W.SCHEMES.items() for o in sch.options
+             if o in ("sigma0", "f", "sigma_px")]
+_NON_NEGATIVE = [(s, o) for s, sch in W.SCHEMES.items() for o in sch.options
+                 if o in ("sigma_floor", "axial_floor", "axial_coeff", "conf_min")]
+
+
+def _ids(pairs):
+    return [f"{s}-{o}" for s, o in pairs]
+
+
+def _compute_inputs(n=8, seed=30):
+    rng = np.random.default_rng(seed)
+    pp, pq = _niw_pred(rng, n), _niw_pred(rng, n)
+    return _rot(seed), pp, pq, rng.normal(scale=0.01, size=(n, 3))
+
+
+def test_every_numeric_option_has_a_rule():
+    numeric = {o for sch in W.SCHEMES.values() for o, d in sch.options.items()
+               if not isinstance(d, (str, bool))}
+    assert numeric == {o for _, o in _POSITIVE + _NON_NEGATIVE}
+
+
+def test_sigma0_zero_is_an_uncertainty_error_not_a_zero_division():
+    R, pp, pq, _ = _compute_inputs()
+    for scheme in ("uniform", "conf"):
+        with pytest.raises(UncertaintyError,
+                           match=rf"scheme '{scheme}': option 'sigma0' = 0.0 \(must be > 0\)"):
+            W.compute(scheme, R, pp, pq, sigma0=0)
+
+
+@pytest.mark.parametrize("scheme, option", _POSITIVE, ids=_ids(_POSITIVE))
+@settings(max_examples=30, deadline=None)
+@given(value=st.floats(max_value=0.0, allow_nan=False, allow_infinity=False)
+       | st.integers(max_value=0))
+def test_positive_options_reject_zero_and_negative(scheme, option, value):
+    R, pp, pq, r = _compute_inputs()
+    with pytest.raises(UncertaintyError, match=rf"option '{option}' = .* \(must be > 0\)"):
+        W.compute(scheme, R, pp, pq, residual=r, **{option: value})
+
+
+@pytest.mark.parametrize("scheme, option", _NON_NEGATIVE, ids=_ids(_NON_NEGATIVE))
+@settings(max_examples=30, deadline=None)
+@given(value=st.floats(max_value=0.0, exclude_max=True, allow_nan=False,
+                 allow_infinity=False)
+       | st.integers(max_value=-1))
+def test_non_negative_options_reject_negative(scheme, option, value):
+    R, pp, pq, r = _compute_inputs()
+    with pytest.raises(UncertaintyError, match=rf"option '{option}' = .* \(must be >= 0\)"):
+        W.compute(scheme, R, pp, pq, residual=r, **{option: value})
+
+
+@pytest.mark.parametrize("scheme, option", _POSITIVE + _NON_NEGATIVE,
+                         ids=_ids(_POSITIVE + _NON_NEGATIVE))
+@settings(max_examples=30, deadline=None)
+@given(value=st.floats(1e-3, 1e3) | st.sampled_from([1, 10, np.float32(0.5), np.float64(2.0)]))
+def test_options_in_range_are_accepted(scheme, option, value):
+    R, pp, pq, r = _compute_inputs()
+    res = W.compute(scheme, R, pp, pq, residual=r, **{option: value})
+    assert np.isfinite(res.info).all() and len(res) == 8
+    if option in ("sigma_floor", "axial_floor", "axial_coeff", "conf_min"):
+        W.compute(scheme, R, pp, pq, residual=r, **{option: 0.0})  # the bound is allowed
+
+
+@pytest.mark.parametrize("scheme, option", _POSITIVE + _NON_NEGATIVE,
+                         ids=_ids(_POSITIVE + _NON_NEGATIVE))
+@pytest.mark.parametrize("value, rule", [
+    (float("nan"), r"must be finite, got nan"), (float("inf"), r"must be finite, got inf"),
+    (-np.inf, r"must be finite, got -inf"), ("0.1", r"must be a real number, got '0.1'"),
+    (None, r"must be a real number, got None"), (True, r"must be a real number, got True"),
+    (np.array([0.1, 0.2]), r"must be a real number"), (1j, r"must be a real number"),
+])
+def test_options_must_be_finite_real_numbers(scheme, option, value, rule):
+    R, pp, pq, r = _compute_inputs()
+    with pytest.raises(UncertaintyError, match=rf"scheme '{scheme}': option '{option}' {rule}"):
+        W.compute(scheme, R, pp, pq, residual=r, **{option: value})
+
+
+def test_boolean_and_string_options():
+    R, pp, pq, _ = _compute_inputs()
+    with pytest.raises(UncertaintyError, match="option 'use_cov' must be True or False"):
+        W.compute("sensor", R, pp, pq, use_cov="yes")
+    W.compute("sensor", R, pp, pq, use_cov=np.True_)
+    with pytest.raises(UnknownNameError, match="aleatoric, epistemic, total"):
+        W.compute("niw_axial", R, pp, pq, readout="mean")
+    with pytest.raises(UnknownNameError, match="NIW decomposition variant"):
+        W.compute("niw_epi", R, pp, pq, variant="bogus")
+    with pytest.raises(UncertaintyError, match="unknown option"):  # names first, then values
+        W.compute("uniform", R, pp, pq, sigma_0=0)
+
+
+@pytest.mark.parametrize("which", ["pred_p", "pred_q"])
+@pytest.mark.parametrize("bad", [None, [("points", np.zeros((3, 3)))], np.zeros((3, 3))],
+                         ids=["None", "list", "array"])
+def test_pred_p_and_pred_q_must_be_mappings(which, bad):
+    R, pp, pq, _ = _compute_inputs()
+    args = {"pred_p": pp, "pred_q": pq, which: bad}
+    with pytest.raises(UncertaintyError,
+                       match=rf"^{which}: expected a mapping of per-point fields.*"
+                             rf"got {type(bad).__name__}$"):
+        W.compute("niw_full", R, args["pred_p"], args["pred_q"])
+
+
+@pytest.mark.parametrize("R", [None, "eye", np.eye(2), np.eye(4)[:3], [[1, 0, 0], [0, 1]],
+                               np.full((3, 3), np.nan), np.diag([1.0, 1.0, np.inf])],
+                         ids=["None", "str", "2x2", "3x4", "ragged", "nan", "inf"])
+def test_R_must_be_a_finite_3x3_array(R):
+    _, pp, pq, _ = _compute_inputs()
+    with pytest.raises(UncertaintyError, match=r"^R_i_j: expected a finite \(3, 3\) rotation"):
+        W.compute("niw_full", R, pp, pq)
