@@ -177,10 +177,252 @@ class _Writer:
         if self._w is not None:
             self._w.rewrite(ts, Ts)
             self._w.__exit__(None, None, None)
+            self._w = None
 
     def abort(self):
         if self._w is not None:
             self._w.__exit__(None, None, None)
+            self._w = None
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What ``Session.step`` returns for one frame.
+
+    Attributes:
+        index, timestamp: the frame's index and rgb time stamp.
+        stamp: the time stamp its pose is written with (``PipelineConfig.stamp``).
+        T_w_c: (4, 4) current estimate of the camera-to-world pose (keyframes move it later).
+        kf_id: keyframe the pose is relative to (-1 before the first keyframe).
+        tracking: the frontend's result against the keyframe, or None (no tracking ran).
+        new_keyframe: whether this frame became a keyframe.
+        events: the tracking events of this frame.
+        seconds: this frame's time (prediction, if given to ``step``, + tracking + backend).
+    """
+
+    index: int
+    timestamp: float
+    stamp: float
+    T_w_c: np.ndarray
+    kf_id: int
+    tracking: TrackResult | None
+    new_keyframe: bool
+    events: tuple[TrackingEvent, ...]
+    seconds: float
+
+
+class Session:
+    """One SLAM run, stepped frame by frame (in the spirit of KISS-ICP's ``register_frame``).
+
+    ``Session(config, trajectory_path=...)``, then ``step(frame, prediction)`` for every
+    frame in time order, then ``finish()`` for the optimised ``RunResult``; ``abort()``
+    closes the trajectory file after an error. ``run_slam`` is this loop over a sequence
+    and a predictor; a notebook, a ROS node or a sweep can drive a session directly, and
+    several sessions (one per weighting scheme) can consume the same predictions.
+    """
+
+    def __init__(self, config: PipelineConfig | None = None, *,
+                 trajectory_path: str | Path | None = None):
+        config = config or PipelineConfig()
+        if config.stamp not in ("depth", "rgb"):
+            from slam.errors import SlamError
+
+            raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
+        self.config = config
+        self.tracker = Tracker(config.frontend)
+        self.graph = PoseGraph(config.backend)
+        self._writer = _Writer(trajectory_path)
+        self._memory = config.track_memory
+        if self._memory:
+            tracemalloc.start()
+        self._stamps: list[float] = []
+        self._anchors: list[tuple[int, np.ndarray]] = []  # (kf_id, T_kf_c) per frame
+        self._frame_seconds: list[float] = []
+        self._events: list[TrackingEvent] = []
+        self._keyframes: dict[int, Keyframe] = {}
+        self._kf: Keyframe | None = None
+        # Constant-velocity motion model kept relative to the current keyframe, so that the
+        # backend moving keyframe poses (iSAM2 after a loop closure) cannot corrupt it.
+        self._T_kf_last = np.eye(4)  # last frame's pose in the current keyframe
+        self._velocity = np.eye(4)  # last inter-frame motion, T_prev_cur
+        self._lost = False
+        self._t_start = time.perf_counter()
+
+    @property
+    def frame_count(self) -> int:
+        """Frames stepped so far."""
+        return len(self._stamps)
+
+    def prepare(self, prediction):
+        """``prediction`` as this session tracks on it (``Tracker.prepare``; idempotent)."""
+        return self.tracker.prepare(prediction)
+
+    # ------------------------------------------------------------------ one frame
+
+    def step(self, frame: Frame, prediction, *, predict_seconds: float = 0.0) -> FrameResult:
+        """Track one frame on ``prediction`` (its predictor's output for ``frame``) and
+        update the graph; ``predict_seconds`` (the prediction's time) is counted in the
+        frame's time."""
+        t0 = time.perf_counter() - predict_seconds
+        n_events = len(self._events)
+        pred = self.prepare(prediction)
+        n_valid = int(pred.valid.sum())
+        min_inliers = self.config.frontend.min_inliers
+        result = None
+        new_keyframe = False
+        kf = self._kf
+        if kf is None:
+            if n_valid < min_inliers:
+                self._event(frame, "empty_depth",
+                            f"only {n_valid} valid points; waiting for a frame to start on")
+                return self._record(frame, -1, np.eye(4), np.eye(4), None, False, t0, n_events)
+            self._kf = self._add_keyframe(frame, pred, np.eye(4))
+            self.graph.update()
+            new_keyframe = True
+            T_w_c, T_kf_c = np.eye(4), np.eye(4)
+        else:
+            T_w_kf = self.graph.pose(kf.kf_id)
+            T_kf_pred = orthonormalize(self._T_kf_last @ self._velocity)
+            T_w_pred = orthonormalize(T_w_kf @ T_kf_pred)
+            if n_valid < min_inliers:
+                self._event(frame, "empty_depth",
+                            f"only {n_valid} valid points; pose from the motion model")
+            else:
+                result = self.tracker.track(kf, pred, frame.rgb, T_kf_pred)
+            if result is not None and result.ok:
+                if self._lost:
+                    self._event(frame, "recovered",
+                                f"tracking recovered against keyframe {kf.kf_id} "
+                                f"({result.n_inliers} inliers"
+                                f"{', sparse init' if result.used_sparse else ''})")
+                    self._lost = False
+                T_kf_c = result.T_i_j
+                T_w_c = orthonormalize(T_w_kf @ T_kf_c)
+                if self.tracker.needs_keyframe(result):
+                    edge = Constraint(i=kf.kf_id, j=-1, T_i_j=result.T_i_j, info=result.info,
+                                      corr=result.corr, kind="odometry",
+                                      inlier_fraction=result.inlier_fraction)
+                    T_w_c, T_kf_c = self._switch_keyframe(frame, pred, T_w_c, edge)
+                    new_keyframe = True
+            else:
+                T_kf_c, T_w_c = T_kf_pred, T_w_pred
+                if not self._lost:
+                    why = ("no depth" if result is None else
+                           f"{result.n_inliers} inliers, overlap {result.inlier_fraction:.2f}, "
+                           f"condition {result.condition:.1e}")
+                    self._event(frame, "lost", f"tracking lost against keyframe {kf.kf_id} "
+                                               f"({why}); pose from the motion model")
+                self._lost = True
+                if n_valid >= min_inliers:
+                    # Restart on this frame: a new keyframe bridged by a weak motion-model edge.
+                    # Divided by info_scale: the backend deflates every edge by it, but this
+                    # prior is a stated sigma, not a sum over correlated points.
+                    c = self.config
+                    info = np.diag([1 / c.lost_sigma_rot**2] * 3 + [1 / c.lost_sigma_trans**2] * 3)
+                    edge = Constraint(i=kf.kf_id, j=-1, T_i_j=T_kf_pred,
+                                      info=info / c.backend.info_scale, corr=None,
+                                      kind="odometry", inlier_fraction=0.0)
+                    T_w_c, T_kf_c = self._switch_keyframe(frame, pred, T_w_c, edge)
+                    new_keyframe = True
+                    self._event(frame, "recovered",
+                                f"tracking restarted on new keyframe {self._kf.kf_id}")
+                    self._lost = False
+            if result is not None and result.used_sparse and result.ok:
+                self._event(frame, "sparse_init", "ORB/PnP initialisation used")
+        return self._record(frame, self._kf.kf_id, T_kf_c, T_w_c, result, new_keyframe, t0,
+                            n_events)
+
+    def _add_keyframe(self, frame: Frame, pred, T_w_c: np.ndarray) -> Keyframe:
+        kf_id = len(self._keyframes)
+        new = self.tracker.make_keyframe(kf_id, frame.index, frame.timestamp, frame.rgb, pred,
+                                         frame.K)
+        self._keyframes[kf_id] = new
+        self.graph.add_keyframe(kf_id, T_w_c)
+        return new
+
+    def _switch_keyframe(self, frame: Frame, pred, T_w_c: np.ndarray, edge: Constraint
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Make ``frame`` a keyframe at ``T_w_c``, link it to the current one by ``edge``
+        (its ``j`` is filled in), close loops, update the graph; returns the frame's
+        (T_w_c, T_kf_c) in the new keyframe."""
+        new = self._add_keyframe(frame, pred, T_w_c)
+        self.graph.add_constraint(replace(edge, j=new.kf_id))
+        _close_loops(self.tracker, self.graph, self._keyframes, new, self.config.loops, frame,
+                     self._event)
+        self.graph.update()
+        self._kf = new
+        return self.graph.pose(new.kf_id), np.eye(4)
+
+    def _record(self, frame: Frame, kf_id: int, T_kf_c: np.ndarray, T_w_c: np.ndarray,
+                result: TrackResult | None, new_keyframe: bool, t0: float,
+                n_events: int) -> FrameResult:
+        """Bookkeeping after a frame: the motion model, the per-frame lists, the writer."""
+        anchors = self._anchors
+        if kf_id >= 0 and anchors and anchors[-1][0] == kf_id:
+            self._velocity = orthonormalize(se3_inv(anchors[-1][1]) @ T_kf_c)
+        elif kf_id >= 0 and anchors and anchors[-1][0] >= 0:
+            # Keyframe switched on this frame: the previous frame in the new keyframe.
+            k_prev, T_kprev_prev = anchors[-1]
+            T_kf_prev = se3_inv(self.graph.pose(kf_id)) @ self.graph.pose(k_prev) @ T_kprev_prev
+            self._velocity = orthonormalize(se3_inv(T_kf_prev) @ T_kf_c)
+        self._T_kf_last = T_kf_c
+        stamp = self._stamp_of(frame)
+        self._stamps.append(stamp)
+        anchors.append((kf_id, T_kf_c))
+        seconds = time.perf_counter() - t0
+        self._frame_seconds.append(seconds)
+        self._writer.append(stamp, T_w_c)
+        return FrameResult(index=frame.index, timestamp=frame.timestamp, stamp=stamp,
+                           T_w_c=T_w_c, kf_id=kf_id, tracking=result,
+                           new_keyframe=new_keyframe,
+                           events=tuple(self._events[n_events:]), seconds=seconds)
+
+    def _stamp_of(self, frame: Frame) -> float:
+        if self.config.stamp == "depth" and frame.depth_timestamp is not None:
+            return float(frame.depth_timestamp)
+        return float(frame.timestamp)
+
+    def _event(self, frame: Frame, kind: str, message: str) -> None:
+        self._events.append(TrackingEvent(frame.index, frame.timestamp, kind, message))
+        (log.warning if kind in ("lost", "empty_depth") else log.info)(
+            "frame %d (t=%.3f): %s", frame.index, frame.timestamp, message)
+
+    # ------------------------------------------------------------------ the end
+
+    def finish(self) -> RunResult:
+        """Final batch optimisation, optimised trajectory (file rewritten atomically)."""
+        if not self._stamps:
+            from slam.errors import SlamError
+
+            raise SlamError("the sequence yielded no frames")
+        graph, config = self.graph, self.config
+        if graph.num_keyframes > 1 and config.backend.final_batch:
+            graph.optimize_batch()
+        kf_poses = graph.poses() if graph.num_keyframes else {}
+        covariances = ({k: graph.marginal_covariance(k) for k in kf_poses}
+                       if config.marginals and kf_poses else None)
+        T_final = np.stack([orthonormalize(kf_poses[k] @ T) if k >= 0 else T
+                            for k, T in self._anchors])
+        seconds = time.perf_counter() - self._t_start
+        self._writer.finish(np.asarray(self._stamps), T_final)
+        peak = None
+        if self._memory:
+            peak = tracemalloc.get_traced_memory()[1] / 2**20
+            tracemalloc.stop()
+            self._memory = False
+        return RunResult(timestamps=np.asarray(self._stamps), T_w_c=T_final,
+                         keyframe_poses=kf_poses, keyframes=graph.num_keyframes,
+                         loop_closures=graph.num_loop_closures, seconds=seconds,
+                         frame_seconds=np.asarray(self._frame_seconds),
+                         events=tuple(self._events), peak_memory_mb=peak,
+                         keyframe_covariances=covariances)
+
+    def abort(self) -> None:
+        """Close the trajectory file (it keeps the poses written so far)."""
+        self._writer.abort()
+        if self._memory:
+            tracemalloc.stop()
+            self._memory = False
 
 
 def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None = None, *,
@@ -195,179 +437,27 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         trajectory_path: TUM file written incrementally and finally after optimisation.
         progress: called after each frame with (frame count, tracking result or None).
     """
-    config = config or PipelineConfig()
-    if config.stamp not in ("depth", "rgb"):
-        from slam.errors import SlamError
-
-        raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
-    tracker = Tracker(config.frontend)
-    graph = PoseGraph(config.backend)
-    writer = _Writer(trajectory_path)
-    if config.track_memory:
-        tracemalloc.start()
-
-    stamps: list[float] = []
-    anchors: list[tuple[int, np.ndarray]] = []  # (kf_id, T_kf_c) per frame
-    frame_seconds: list[float] = []
-    events: list[TrackingEvent] = []
-    keyframes: dict[int, Keyframe] = {}
-    kf: Keyframe | None = None
-    # Constant-velocity motion model kept relative to the current keyframe, so that the
-    # backend moving keyframe poses (iSAM2 after a loop closure) cannot corrupt it.
-    T_kf_last = np.eye(4)  # last frame's pose in the current keyframe
-    velocity = np.eye(4)  # last inter-frame motion, T_prev_cur
-    lost = False
-    t_start = time.perf_counter()
-
-    def stamp_of(frame):
-        if config.stamp == "depth" and frame.depth_timestamp is not None:
-            return float(frame.depth_timestamp)
-        return float(frame.timestamp)
-
-    def event(frame, kind, message):
-        events.append(TrackingEvent(frame.index, frame.timestamp, kind, message))
-        (log.warning if kind in ("lost", "empty_depth") else log.info)(
-            "frame %d (t=%.3f): %s", frame.index, frame.timestamp, message)
-
-    def add_keyframe(frame, pred, T_w_c):
-        kf_id = len(keyframes)
-        new = tracker.make_keyframe(kf_id, frame.index, frame.timestamp, frame.rgb, pred, frame.K)
-        keyframes[kf_id] = new
-        graph.add_keyframe(kf_id, T_w_c)
-        return new
+    session = Session(config, trajectory_path=trajectory_path)
 
     def predicted(frames):
         # Prediction runs with the read-ahead, so a learned predictor (torch releases the
         # GIL) works on the next frames while this thread tracks.
         for frame in frames:
             t = time.perf_counter()
-            pred = tracker.prepare(predictor.predict(frame))
+            pred = session.prepare(predictor.predict(frame))
             yield frame, pred, time.perf_counter() - t
 
-    source = (prefetch(predicted(frames), config.prefetch) if config.prefetch > 0
-              else predicted(frames))
+    depth = session.config.prefetch
+    source = prefetch(predicted(frames), depth) if depth > 0 else predicted(frames)
     try:
         for frame, pred, predict_seconds in source:
-            # Per-frame time: this frame's prediction plus its tracking and backend work.
-            t0 = time.perf_counter() - predict_seconds
-            n_valid = int(pred.valid.sum())
-            result = None
-            if kf is None:
-                if n_valid < config.frontend.min_inliers:
-                    event(frame, "empty_depth",
-                          f"only {n_valid} valid points; waiting for a frame to start on")
-                    T_w_c = np.eye(4)
-                    stamps.append(stamp_of(frame))
-                    anchors.append((-1, T_w_c))
-                    frame_seconds.append(time.perf_counter() - t0)
-                    writer.append(stamp_of(frame), T_w_c)
-                    if progress:
-                        progress(len(stamps), None)
-                    continue
-                kf = add_keyframe(frame, pred, np.eye(4))
-                graph.update()
-                T_w_c = np.eye(4)
-                T_kf_c = np.eye(4)
-            else:
-                T_w_kf = graph.pose(kf.kf_id)
-                T_kf_pred = orthonormalize(T_kf_last @ velocity)
-                T_w_pred = orthonormalize(T_w_kf @ T_kf_pred)
-                if n_valid < config.frontend.min_inliers:
-                    event(frame, "empty_depth",
-                          f"only {n_valid} valid points; pose from the motion model")
-                    result = None
-                else:
-                    result = tracker.track(kf, pred, frame.rgb, T_kf_pred)
-                if result is not None and result.ok:
-                    if lost:
-                        event(frame, "recovered",
-                              f"tracking recovered against keyframe {kf.kf_id} "
-                              f"({result.n_inliers} inliers"
-                              f"{', sparse init' if result.used_sparse else ''})")
-                        lost = False
-                    T_kf_c = result.T_i_j
-                    T_w_c = orthonormalize(T_w_kf @ T_kf_c)
-                    if tracker.needs_keyframe(result):
-                        new = add_keyframe(frame, pred, T_w_c)
-                        graph.add_constraint(Constraint(
-                            i=kf.kf_id, j=new.kf_id, T_i_j=result.T_i_j, info=result.info,
-                            corr=result.corr, kind="odometry",
-                            inlier_fraction=result.inlier_fraction))
-                        _close_loops(tracker, graph, keyframes, new, config.loops, frame, event)
-                        graph.update()
-                        kf = new
-                        T_w_c = graph.pose(kf.kf_id)
-                        T_kf_c = np.eye(4)
-                else:
-                    T_kf_c = T_kf_pred
-                    T_w_c = T_w_pred
-                    if not lost:
-                        why = ("no depth" if result is None else
-                               f"{result.n_inliers} inliers, overlap {result.inlier_fraction:.2f}, "
-                               f"condition {result.condition:.1e}")
-                        event(frame, "lost", f"tracking lost against keyframe {kf.kf_id} ({why}); "
-                                             "pose from the motion model")
-                    lost = True
-                    if n_valid >= config.frontend.min_inliers:
-                        # Restart on this frame: a new keyframe bridged by a weak motion-model edge.
-                        new = add_keyframe(frame, pred, T_w_c)
-                        # Divided by info_scale: the backend deflates every edge by it, but
-                        # this prior is a stated sigma, not a sum over correlated points.
-                        info = np.diag([1 / config.lost_sigma_rot**2] * 3
-                                       + [1 / config.lost_sigma_trans**2] * 3)
-                        info = info / config.backend.info_scale
-                        graph.add_constraint(Constraint(i=kf.kf_id, j=new.kf_id, T_i_j=T_kf_pred,
-                                                        info=info, corr=None, kind="odometry",
-                                                        inlier_fraction=0.0))
-                        _close_loops(tracker, graph, keyframes, new, config.loops, frame, event)
-                        graph.update()
-                        kf = new
-                        T_kf_c = np.eye(4)
-                        T_w_c = graph.pose(kf.kf_id)
-                        event(frame, "recovered", f"tracking restarted on new keyframe {kf.kf_id}")
-                        lost = False
-                if result is not None and result.used_sparse and result.ok:
-                    event(frame, "sparse_init", "ORB/PnP initialisation used")
-            if kf is not None and anchors and anchors[-1][0] == kf.kf_id:
-                velocity = orthonormalize(se3_inv(anchors[-1][1]) @ T_kf_c)
-            elif kf is not None and anchors and anchors[-1][0] >= 0:
-                # Keyframe switched on this frame: the previous frame in the new keyframe.
-                k_prev, T_kprev_prev = anchors[-1]
-                T_kf_prev = se3_inv(graph.pose(kf.kf_id)) @ graph.pose(k_prev) @ T_kprev_prev
-                velocity = orthonormalize(se3_inv(T_kf_prev) @ T_kf_c)
-            T_kf_last = T_kf_c
-            stamps.append(stamp_of(frame))
-            anchors.append((kf.kf_id, T_kf_c))
-            frame_seconds.append(time.perf_counter() - t0)
-            writer.append(stamp_of(frame), T_w_c)
+            res = session.step(frame, pred, predict_seconds=predict_seconds)
             if progress:
-                progress(len(stamps), result)
-
-        if not stamps:
-            from slam.errors import SlamError
-
-            raise SlamError("the sequence yielded no frames")
-        if graph.num_keyframes > 1 and config.backend.final_batch:
-            graph.optimize_batch()
-        kf_poses = graph.poses() if graph.num_keyframes else {}
-        covariances = ({k: graph.marginal_covariance(k) for k in kf_poses}
-                       if config.marginals and kf_poses else None)
-        T_final = np.stack([orthonormalize(kf_poses[k] @ T) if k >= 0 else T
-                            for k, T in anchors])
-        seconds = time.perf_counter() - t_start
-        writer.finish(np.asarray(stamps), T_final)
+                progress(session.frame_count, res.tracking)
+        return session.finish()
     except BaseException:
-        writer.abort()
+        session.abort()
         raise
-    peak = None
-    if config.track_memory:
-        peak = tracemalloc.get_traced_memory()[1] / 2**20
-        tracemalloc.stop()
-    return RunResult(timestamps=np.asarray(stamps), T_w_c=T_final, keyframe_poses=kf_poses,
-                     keyframes=graph.num_keyframes, loop_closures=graph.num_loop_closures,
-                     seconds=seconds, frame_seconds=np.asarray(frame_seconds),
-                     events=tuple(events), peak_memory_mb=peak,
-                     keyframe_covariances=covariances)
 
 
 def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyframe],

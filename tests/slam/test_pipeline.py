@@ -189,3 +189,43 @@ def test_predictor_error_in_the_prefetch_thread_reaches_the_caller(synthetic_sma
     # The frames tracked before the failure are on disk.
     stamps, _ = read_trajectory(out)
     assert len(stamps) == 5
+
+
+def test_sessions_in_lockstep_equal_per_scheme_runs(synthetic_small, tmp_path):
+    """Several sessions stepping the same predictions give what run_slam gives per scheme,
+    and each FrameResult matches the trajectory written as it goes."""
+    from slam.pipeline import Session, with_scheme
+
+    seq = TumSequence(synthetic_small, max_frames=20)
+    pred = make_predictor("sensor")
+    base = PipelineConfig(prefetch=0)
+    schemes = ("uniform", "sensor")
+    alone = {s: run_slam(seq, pred, with_scheme(base, s)) for s in schemes}
+    sessions = {s: Session(with_scheme(base, s), trajectory_path=tmp_path / s / "traj.txt")
+                for s in schemes}
+    steps = {s: [] for s in schemes}
+    for frame in seq:
+        prediction = pred.predict(frame)  # once per frame, for every scheme
+        for s, session in sessions.items():
+            steps[s].append(session.step(frame, prediction))
+    for s, session in sessions.items():
+        res = session.finish()
+        np.testing.assert_array_equal(res.timestamps, alone[s].timestamps)
+        np.testing.assert_allclose(res.T_w_c, alone[s].T_w_c, rtol=0, atol=1e-12)
+        assert res.keyframes == alone[s].keyframes
+        assert [e.kind for e in res.events] == [e.kind for e in alone[s].events]
+        assert [r.index for r in steps[s]] == [f.index for f in seq]
+        assert sum(r.new_keyframe for r in steps[s]) == res.keyframes
+        assert steps[s][0].kf_id == 0 and steps[s][0].new_keyframe
+        t, T = read_trajectory(tmp_path / s / "traj.txt")
+        np.testing.assert_allclose(T, res.T_w_c, atol=1e-6)
+
+
+def test_session_without_frames_is_a_clear_error(tmp_path):
+    from slam.errors import SlamError
+    from slam.pipeline import Session
+
+    session = Session(PipelineConfig(), trajectory_path=tmp_path / "t.txt")
+    with pytest.raises(SlamError, match="no frames"):
+        session.finish()
+    session.abort()  # idempotent after an error
