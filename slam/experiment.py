@@ -30,8 +30,6 @@ import numpy as np
 from slam.errors import SlamError
 from slam.pipeline import PipelineConfig, RunResult, run_slam, with_scheme
 from uncertainty import weights as uweights
-from uncertainty.errors import UnknownNameError
-from uncertainty.prediction import POINT_FIELDS
 
 log = logging.getLogger(__name__)
 
@@ -119,24 +117,9 @@ def _read_only(pred):
     return pred
 
 
-def scheme_fields(name: str) -> tuple:
-    """Per-point prediction fields the weighting scheme ``name`` needs.
-
-    An entry that is a tuple means "one of these" (``uncertainty.weights.Scheme.fields``).
-    """
-    if name not in uweights.SCHEMES:
-        raise UnknownNameError("weighting scheme", name, uweights.SCHEMES)
-    return tuple(uweights.SCHEMES[name].fields)
-
-
-def compatible_schemes(prediction) -> list[str]:
-    """Names of the schemes whose required fields ``prediction`` provides."""
-    present = {k for k in POINT_FIELDS if getattr(prediction, k, None) is not None}
-
-    def provided(entry) -> bool:
-        return any(a in present for a in (entry if isinstance(entry, tuple) else (entry,)))
-
-    return [name for name in uweights.SCHEMES if all(map(provided, scheme_fields(name)))]
+# Scheme knowledge lives in uncertainty.weights; these names stay for existing callers.
+scheme_fields = uweights.scheme_fields
+compatible_schemes = uweights.supported_schemes
 
 
 def check_schemes(schemes: Sequence[str], prediction) -> None:

@@ -714,16 +714,41 @@ DEFAULT_SCHEMES: tuple[tuple[tuple[str, ...], str], ...] = (
 )
 
 
-def default_scheme(prediction) -> str:
-    """The default weighting scheme of ``prediction`` (an object or mapping with the
-    ``POINT_FIELDS`` it provides set, others None or absent); see ``DEFAULT_SCHEMES``."""
-    def has(name):
-        value = (prediction.get(name) if isinstance(prediction, Mapping)
-                 else getattr(prediction, name, None))
-        return value is not None
+def present_fields(prediction) -> frozenset[str]:
+    """The ``POINT_FIELDS`` that ``prediction`` (an object such as ``Prediction``, or a
+    mapping) provides, i.e. has and are not None."""
+    def value(name):
+        return (prediction.get(name) if isinstance(prediction, Mapping)
+                else getattr(prediction, name, None))
 
+    return frozenset(k for k in POINT_FIELDS if value(k) is not None)
+
+
+def scheme_fields(name: str) -> tuple:
+    """Per-point prediction fields the weighting scheme ``name`` needs (an entry that is a
+    tuple means "one of these"); an unknown name raises ``UnknownNameError``."""
+    if name not in SCHEMES:
+        raise UnknownNameError("weighting scheme", name, SCHEMES)
+    return tuple(SCHEMES[name].fields)
+
+
+def supported_schemes(prediction) -> list[str]:
+    """Names of the schemes whose required fields ``prediction`` provides, in
+    ``SCHEMES`` order."""
+    present = present_fields(prediction)
+
+    def provided(entry) -> bool:
+        return any(a in present for a in (entry if isinstance(entry, tuple) else (entry,)))
+
+    return [name for name in SCHEMES if all(map(provided, scheme_fields(name)))]
+
+
+def default_scheme(prediction) -> str:
+    """The default weighting scheme of ``prediction`` (see ``present_fields``); see
+    ``DEFAULT_SCHEMES``."""
+    present = present_fields(prediction)
     for fields, scheme in DEFAULT_SCHEMES:
-        if all(has(f) for f in fields):
+        if present.issuperset(fields):
             return scheme
     raise AssertionError("unreachable: the last rule needs no field")
 

@@ -572,3 +572,15 @@ def test_R_must_be_a_finite_3x3_array(R):
     _, pp, pq, _ = _compute_inputs()
     with pytest.raises(UncertaintyError, match=r"^R_i_j: expected a finite \(3, 3\) rotation"):
         W.compute("niw_full", R, pp, pq)
+
+
+def test_supported_schemes_follow_the_fields_present():
+    rng = np.random.default_rng(30)
+    p = _niw_pred(rng, 4)
+    assert W.supported_schemes({"points": p["points"]}) == ["uniform", "sensor"]
+    niw_only = {k: p[k] for k in ("points", "kappa", "nu", "L", "conf")}
+    assert W.supported_schemes(niw_only) == [s for s in W.SCHEMES if s != "hetero"]
+    assert "hetero" in W.supported_schemes({"points": p["points"], "var": p["var"]})
+    assert W.present_fields({"points": p["points"], "conf": None}) == {"points"}
+    with pytest.raises(UnknownNameError, match="weighting scheme"):
+        W.scheme_fields("nope")
