@@ -3,7 +3,7 @@
 A file holds any subset of the ``PipelineConfig`` fields, nested by section::
 
     frontend:
-      tangent_sigma: 0.02
+      tangent_sigma: 0.16
       levels:
         - {stride: 8, max_dist: 0.2, iterations: 8}
         - {stride: 2, max_dist: 0.04, iterations: 4}
@@ -13,6 +13,8 @@ A file holds any subset of the ``PipelineConfig`` fields, nested by section::
       enabled: false
 
 Unknown keys are an error naming the key, its section and the valid keys.
+``config_to_dict`` / ``dump_config`` write the complete resolved configuration in the same
+form, so that ``run_tum.py --config DIR/config.yaml`` reproduces a run.
 """
 
 from __future__ import annotations
@@ -121,3 +123,32 @@ def load_config(path: str | Path, base: PipelineConfig | None = None) -> Pipelin
         return config_from_dict(data, base)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
+
+
+def _plain(value):
+    if dataclasses.is_dataclass(value):
+        return {f.name: (dict(getattr(value, f.name)) if f.name == "scheme_options"
+                         else _plain(getattr(value, f.name)))
+                for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+def config_to_dict(config: PipelineConfig) -> dict:
+    """Every field of ``config`` as plain YAML/JSON types, in the file format above
+    (``config_from_dict(config_to_dict(c)) == c``)."""
+    return _plain(config)
+
+
+def dump_config(config: PipelineConfig, path: str | Path) -> Path:
+    """Write the resolved ``config`` as YAML to ``path`` (atomically); returns the path."""
+    from slam.results_io import write_text_atomic
+
+    path = Path(path)
+    text = ("# Resolved pipeline configuration; `run_tum.py --config` reads it back.\n"
+            + yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    write_text_atomic(path, text)
+    return path

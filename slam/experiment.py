@@ -7,6 +7,7 @@ Output layout under ``out_dir``::
     results.json              per scheme: ate_rmse, rpe_trans_rmse, fps, keyframes, ... (atomic,
                               rewritten after each scheme so an interrupted run keeps the rest)
     results.md                the comparison table
+    config.yaml               the resolved pipeline configuration (also in results.json)
     trajectories.png, ate_over_time.png, schemes.png
 
 The predictor runs once per frame: ``run_comparison`` wraps it in a ``CachedPredictor``, so
@@ -158,11 +159,13 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         scheme -> metrics dict (the content of results.json's "schemes").
     """
     from slam import evaluation
+    from slam.config import config_to_dict, dump_config
     from slam.results_io import write_json_atomic, write_text_atomic
 
     config = config or PipelineConfig()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(config, out_dir / "config.yaml")  # run_tum.py --config reproduces the run
     predictor = CachedPredictor(predictor, cache_frames)
     first = predictor.predict(sequence[0])
     check_schemes(schemes, first)
@@ -175,6 +178,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
               if hasattr(sequence.camera, "width_height")
               else [int(first.points.shape[1]), int(first.points.shape[0])],
               "default_scheme": uweights.default_scheme(first),
+              "config": config_to_dict(config),
               **dict(metadata or {})}
     for scheme in schemes:
         cb = progress_factory(scheme, len(sequence)) if progress_factory else None

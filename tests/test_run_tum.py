@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from datasets.tum import read_trajectory
@@ -44,6 +45,25 @@ def test_run_tum_on_a_tiny_synthetic_sequence(synthetic_small, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "ATE" in proc.stdout and "uniform" in proc.stdout  # the table is printed
     _check_outputs(out, ["uniform", "sensor"], 25, ate_bound=0.05)
+
+
+def test_the_written_config_reproduces_the_run(synthetic_small, tmp_path):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("frontend:\n  tangent_sigma: 0.05\nloops:\n  enabled: false\n")
+    args = ("--predictor", "sensor", "--schemes", "sensor", "--max-frames", 15)
+    first = _run(synthetic_small, *args, "--config", cfg, "--out", tmp_path / "a")
+    assert first.returncode == 0, first.stderr[-3000:]
+    written = tmp_path / "a" / "config.yaml"
+    again = _run(synthetic_small, *args, "--config", written, "--out", tmp_path / "b")
+    assert again.returncode == 0, again.stderr[-3000:]
+    results = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert results["config"]["frontend"]["tangent_sigma"] == 0.05
+    assert results["config"]["loops"]["enabled"] is False
+    assert (tmp_path / "b" / "config.yaml").read_text() == written.read_text()
+    ta, Ta = read_trajectory(tmp_path / "a" / "sensor" / "trajectory.txt")
+    tb, Tb = read_trajectory(tmp_path / "b" / "sensor" / "trajectory.txt")
+    np.testing.assert_array_equal(ta, tb)
+    np.testing.assert_allclose(Ta, Tb, atol=1e-12)
 
 
 def test_run_tum_on_a_few_real_frames(rpy_dir, tmp_path):

@@ -45,3 +45,26 @@ def test_missing_and_unparsable_files(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ConfigError, match="bad.json: cannot parse"):
         load_config(bad)
+
+
+def test_config_dump_round_trips_every_field(tmp_path):
+    import dataclasses
+
+    from slam.config import config_to_dict, dump_config, load_config
+    from slam.frontend import TrackingLevel
+    from slam.pipeline import PipelineConfig
+
+    base = PipelineConfig()
+    cfg = dataclasses.replace(
+        base, prefetch=0, stamp="rgb",
+        frontend=dataclasses.replace(base.frontend, scheme="niw_full",
+                                     scheme_options=(("sigma_floor", 0.003),),
+                                     levels=(TrackingLevel(stride=4, max_dist=0.1,
+                                                           iterations=3),)),
+        loops=dataclasses.replace(base.loops, enabled=False))
+    path = dump_config(cfg, tmp_path / "c.yaml")
+    assert load_config(path) == cfg
+    assert load_config(path, base=PipelineConfig()) == cfg
+    d = config_to_dict(cfg)
+    assert d["frontend"]["scheme_options"] == {"sigma_floor": 0.003}
+    assert d["frontend"]["levels"] == [{"stride": 4, "max_dist": 0.1, "iterations": 3}]
