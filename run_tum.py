@@ -7,18 +7,29 @@
 With no SEQUENCE, a synthetic TUM-style sequence is generated (or reused from the cache)
 and the full comparison runs on it. Writes DIR/<scheme>/trajectory.txt, DIR/results.json,
 DIR/results.md and plots; prints the comparison table.
+
+Every option and the output folder are checked before any work: a bad one is one line
+``error: ...`` and exit code 1. DIR is locked (``DIR/.lock``) for the run's life, so a
+second run on the same DIR fails instead of mixing files. SIGINT / SIGTERM stop the run
+with one line naming the partial trajectory, and exit codes 130 / 143.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent
 DEFAULT_CACHE = REPO / "cache"
 DEFAULT_SYNTHETIC = {"frames": 660, "seed": 7}  # ~22 s: the path closes its loop
+MIN_SIDE, MAX_SIDE = 32, 4096  # --resolution bounds, pixels per side
+LOCK_NAME = ".lock"
 
 log = logging.getLogger("run_tum")
 
@@ -61,10 +72,113 @@ def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise SlamError(f"--resolution: expected WxH like 320x240, got {text!r}") from None
+        raise SlamError(f"--resolution: expected WxH like 320x240 (two integers), got {text!r}"
+                        ) from None
     if w <= 0 or h <= 0:
         raise SlamError(f"--resolution: width and height must be positive, got {text!r}")
+    if w < MIN_SIDE or h < MIN_SIDE:
+        raise SlamError(f"--resolution: {w}x{h} is too small to track; each side must be at "
+                        f"least {MIN_SIDE} px")
+    if w > MAX_SIDE or h > MAX_SIDE:
+        raise SlamError(f"--resolution: {w}x{h} is too large; each side must be at most "
+                        f"{MAX_SIDE} px")
     return w, h
+
+
+def _schemes(text: str | None) -> list[str] | None:
+    """The ``--schemes`` names (None: the predictor's default); unknown, repeated or no
+    names are errors, found before any frame is read."""
+    from slam.errors import SlamError
+    from uncertainty import weights
+
+    if text is None:
+        return None
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise SlamError(f"--schemes: no scheme named in {text!r}; valid: "
+                        f"{', '.join(sorted(weights.SCHEMES))}")
+    seen = set()
+    for name in names:
+        weights.scheme_fields(name)  # unknown name -> error listing the valid ones
+        if name in seen:
+            raise SlamError(f"--schemes: scheme {name!r} is named twice in {text!r}")
+        seen.add(name)
+    return names
+
+
+def check_options(args) -> tuple[tuple[int, int], list[str] | None]:
+    """Check every option that needs no file; returns (resolution, schemes or None)."""
+    from slam.errors import SlamError
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise SlamError(f"--max-frames must be >= 1, got {args.max_frames}")
+    if args.stride < 1:
+        raise SlamError(f"--stride must be >= 1, got {args.stride}")
+    if args.first_frame < 0:
+        raise SlamError(f"--first-frame must be >= 0, got {args.first_frame}")
+    if args.sequence is None and args.synthetic_frames < 1:
+        raise SlamError(f"--synthetic-frames must be >= 1, got {args.synthetic_frames}")
+    return _resolution(args.resolution), _schemes(args.schemes)
+
+
+def check_output_folder(out: Path) -> None:
+    """An existing ``out`` must be a folder; nothing is created here."""
+    from slam.errors import SlamError
+
+    if out.exists() and not out.is_dir():
+        raise SlamError(f"--out {out}: exists and is not a folder")
+
+
+def claim_output_folder(out: Path):
+    """Create ``out``, prove it writable with a probe file, and lock it for this process.
+
+    Returns the open lock file (``out/.lock``, holding this pid); the lock lasts until it
+    is closed (or the process ends). A folder locked by another run is an error naming
+    that run's pid.
+    """
+    import tempfile
+
+    from slam.errors import SlamError
+
+    check_output_folder(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out, prefix=".probe") as probe:
+            probe.write(b"ok\n")
+            probe.flush()
+        fd = os.open(out / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise SlamError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    lock = os.fdopen(fd, "r+", encoding="utf-8")
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): the folder is not locked
+        return lock
+    try:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.seek(0)
+        pid = lock.read().strip() or "unknown"
+        lock.close()
+        raise SlamError(f"{out} is in use by another run (pid {pid})") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    return lock
+
+
+def _release(lock) -> None:
+    with contextlib.suppress(OSError):
+        lock.seek(0)
+        lock.truncate()
+    lock.close()
+
+
+def synthetic_folder(cache: Path, frames: int, seed: int | None = None) -> Path:
+    """Folder of the generated default sequence (``default_sequence``) for these settings."""
+    seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
+    return cache / f"synthetic_seed{seed}_{frames}f"
 
 
 def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None = None) -> Path:
@@ -73,7 +187,7 @@ def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None 
     from datasets import synthetic
 
     seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
-    folder = cache / f"synthetic_seed{seed}_{frames}f"
+    folder = synthetic_folder(cache, frames, seed)
     done = folder / ".complete"
     if done.is_file():
         log.info("reusing cached synthetic sequence %s", folder)
@@ -92,73 +206,160 @@ def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None 
     return folder
 
 
+class Interrupted(KeyboardInterrupt):
+    """Raised in the main thread by SIGINT / SIGTERM; ``signum`` is the signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+class Progress:
+    """What the run has reached, for the interrupt message: the output folder, the scheme
+    being run, its frame count and total, and the schemes finished before it."""
+
+    def __init__(self, bars: bool):
+        self.bars = bars
+        self.out: Path | None = None
+        self.scheme: str | None = None
+        self.count = 0
+        self.total = 0
+        self.finished: list[str] = []
+
+    def factory(self, scheme: str, total: int):
+        """``run_comparison``'s progress factory: counts frames, draws a bar if asked."""
+        if self.scheme is not None:
+            self.finished.append(self.scheme)  # run_comparison only moves on after success
+        self.scheme, self.count, self.total = scheme, 0, int(total)
+        bar = None
+        if self.bars:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc=f"{scheme:>10}", unit="frame", leave=True)
+        progress = self
+
+        class _Callback:
+            def __call__(self, count, result):
+                progress.count = int(count)
+                if bar is not None:
+                    bar.update(1)
+
+            def close(self):
+                if bar is not None:
+                    bar.close()
+
+        return _Callback()
+
+    def interrupted_message(self) -> str:
+        if self.scheme is None:
+            where = f" (output folder {self.out})" if self.out is not None else ""
+            return f"interrupted before tracking started{where}"
+        msg = (f"interrupted after {self.count} frames of scheme {self.scheme} "
+               f"(of {self.total})")
+        if self.out is not None:
+            traj = self.out / self.scheme / "trajectory.txt"
+            msg += (f"; partial trajectory in {traj}" if traj.is_file()
+                    else "; no trajectory written yet")
+            if self.finished:
+                msg += (f"; finished schemes {','.join(self.finished)} in "
+                        f"{self.out / 'results.json'}")
+        return msg
+
+
+@contextlib.contextmanager
+def _interrupts():
+    """SIGINT and SIGTERM raise ``Interrupted`` in the main thread, once: a second signal
+    during the unwinding is ignored, so cleanup finishes. Handlers are restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    fired = []
+
+    def handler(signum, frame):
+        if fired:
+            return
+        fired.append(signum)
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     from datasets.errors import Trust3RError
 
+    progress = Progress(bars=not args.no_progress)
     try:
-        return _run(args)
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+        with _interrupts():
+            try:
+                return _run(args, progress)
+            except Trust3RError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 1
+            except KeyboardInterrupt as exc:
+                signum = getattr(exc, "signum", int(signal.SIGINT))
+                print(progress.interrupted_message(), file=sys.stderr)
+                return 128 + signum
+    except KeyboardInterrupt:  # a signal in the very moment the handlers were swapped
+        print(progress.interrupted_message(), file=sys.stderr)
+        return 130
 
 
-def _run(args) -> int:
+def _run(args, progress: Progress) -> int:
     from datasets.sequence import open_sequence
     from slam.config import load_config
     from slam.experiment import compatible_schemes, run_comparison
     from slam.pipeline import PipelineConfig
     from uncertainty.predictors import make_predictor
 
+    resolution, schemes = check_options(args)  # before any file is touched
     if args.sequence is None:
-        seq_path = default_sequence(Path(args.cache), args.synthetic_frames,
-                                    progress=not args.no_progress)
+        folder = synthetic_folder(Path(args.cache), args.synthetic_frames)
     else:
-        seq_path = Path(args.sequence)
-    if args.stride < 1:
-        from slam.errors import SlamError
+        folder = Path(args.sequence)
+    # The default DIR is outputs/<sequence name>, the name being the folder's (TumSequence.name).
+    out = Path(args.out) if args.out else REPO / "outputs" / folder.name
+    check_output_folder(out)
 
-        raise SlamError(f"--stride must be >= 1, got {args.stride}")
-    sequence = open_sequence(seq_path, intrinsics=args.intrinsics,
-                             undistort=not args.no_undistort, resize=_resolution(args.resolution),
-                             max_frames=args.max_frames, stride=args.stride,
+    def open_it(path):
+        return open_sequence(path, intrinsics=args.intrinsics, undistort=not args.no_undistort,
+                             resize=resolution, max_frames=args.max_frames, stride=args.stride,
                              first_frame=args.first_frame)
-    options = {"folder": args.npz_dir} if args.predictor == "npz" else {}
-    predictor = make_predictor(args.predictor, **options)
-    config = PipelineConfig()
-    if args.config:
-        config = load_config(args.config, base=config)
-    if args.schemes:
-        schemes = [s.strip() for s in args.schemes.split(",") if s.strip()]
-    else:
-        schemes = compatible_schemes(predictor.predict(sequence[0]))
-    out = Path(args.out) if args.out else REPO / "outputs" / sequence.name
-    log.info("%s: %d frames at %s, predictor %s, schemes %s -> %s", sequence.name,
-             len(sequence), args.resolution, args.predictor, ",".join(schemes), out)
 
-    factory = None
-    if not args.no_progress:
-        from tqdm import tqdm
+    with contextlib.ExitStack() as stack:
+        if args.sequence is None:
+            stack.callback(_release, claim_output_folder(out))  # before generating
+            progress.out = out
+            seq_path = default_sequence(Path(args.cache), args.synthetic_frames,
+                                        progress=not args.no_progress)
+            sequence = open_it(seq_path)
+        else:
+            sequence = open_it(folder)  # a bad sequence path leaves no output folder behind
+            stack.callback(_release, claim_output_folder(out))
+            progress.out = out
+        options = {"folder": args.npz_dir} if args.predictor == "npz" else {}
+        predictor = make_predictor(args.predictor, **options)
+        config = PipelineConfig()
+        if args.config:
+            config = load_config(args.config, base=config)
+        if schemes is None:
+            schemes = compatible_schemes(predictor.predict(sequence[0]))
+        log.info("%s: %d frames at %s, predictor %s, schemes %s -> %s", sequence.name,
+                 len(sequence), args.resolution, args.predictor, ",".join(schemes), out)
 
-        def factory(scheme, total):
-            bar = tqdm(total=total, desc=f"{scheme:>10}", unit="frame", leave=True)
-
-            class _Cb:
-                def __call__(self, count, result):
-                    bar.update(1)
-
-                def close(self):
-                    bar.close()
-
-            return _Cb()
-
-    results = run_comparison(sequence, predictor, schemes, out, config=config,
-                             progress_factory=factory, sequence_name=sequence.name)
-    print((out / "results.md").read_text())
-    print(f"written: {out}/<scheme>/trajectory.txt, {out}/results.json, {out}/results.md"
-          + (", plots" if any("ate_rmse" in r for r in results.values()) else ""))
+        results = run_comparison(sequence, predictor, schemes, out, config=config,
+                                 progress_factory=progress.factory,
+                                 sequence_name=sequence.name)
+        print((out / "results.md").read_text())
+        print(f"written: {out}/<scheme>/trajectory.txt, {out}/results.json, {out}/results.md"
+              + (", plots" if any("ate_rmse" in r for r in results.values()) else ""))
     return 0
 
 
