@@ -31,8 +31,17 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from slam.errors import SlamError
+from slam.errors import (
+    ConfigError,
+    ConfigNameError,
+    SlamError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_real,
+)
 from slam.factors import (
+    RobustKernel,
     between_summary_factor,
     dense_pair_factor,
     resolve_robust,
@@ -43,10 +52,13 @@ from slam.types import Constraint
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BackendConfig", "PoseGraph", "FACTOR_KINDS", "CONSTRAINT_KINDS"]
+__all__ = ["BackendConfig", "PoseGraph", "FACTOR_KINDS", "CONSTRAINT_KINDS", "ROBUST_KERNEL_NAMES"]
 
 FACTOR_KINDS = ("dense", "between")
 CONSTRAINT_KINDS = ("odometry", "loop")
+#: Values of ``BackendConfig.loop_robust`` / ``point_robust`` (a ``RobustKernel`` also works).
+ROBUST_KERNEL_NAMES: tuple[str | None, ...] = (*(k.value for k in RobustKernel), None)
+_ROBUST_SHOWN = ", ".join(repr(k.value) for k in RobustKernel) + " or None"
 
 
 @dataclass(frozen=True)
@@ -88,26 +100,33 @@ class BackendConfig:
     max_points_per_edge: int = 2000
 
     def __post_init__(self) -> None:
-        if self.factor not in FACTOR_KINDS:
-            raise SlamError(f"BackendConfig.factor: unknown {self.factor!r}; valid: {FACTOR_KINDS}")
-        resolve_robust(self.loop_robust)
-        resolve_robust(self.point_robust)
-        for name in ("loop_robust_k", "point_robust_k", "info_scale", "isam_relinearize_threshold"):
+        check_choice(self, "factor", FACTOR_KINDS)
+        for name in ("loop_robust", "point_robust"):  # names as resolve_robust reads them
             value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise SlamError(f"BackendConfig.{name} must be finite and > 0, got {value}")
+            try:
+                ok = value is None or (isinstance(value, str) and resolve_robust(value))
+            except SlamError:
+                ok = False
+            if not ok:
+                raise ConfigNameError(f"BackendConfig.{name}", value, ROBUST_KERNEL_NAMES,
+                                      shown=_ROBUST_SHOWN)
+        for name in ("loop_robust_k", "point_robust_k", "info_scale", "isam_relinearize_threshold"):
+            check_real(self, name, gt=0)
         for name in ("relinearize_skip", "lm_max_iterations", "max_points_per_edge"):
-            if int(getattr(self, name)) < 1:
-                raise SlamError(f"BackendConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.isam_extra_iterations < 0:
-            raise SlamError(
-                "BackendConfig.isam_extra_iterations must be >= 0, "
-                f"got {self.isam_extra_iterations}"
-            )
-        if len(self.prior_sigmas) != 2 or min(self.prior_sigmas) <= 0:
-            raise SlamError(
-                f"BackendConfig.prior_sigmas must be (rad > 0, m > 0), got {self.prior_sigmas}"
-            )
+            check_int(self, name, ge=1)
+        check_int(self, "isam_extra_iterations", ge=0)
+        check_bool(self, "final_batch")
+        check_real(self, "lm_relative_error_tol", ge=0)
+        sigmas = self.prior_sigmas
+        if not (isinstance(sigmas, tuple) and len(sigmas) == 2
+                and all(_is_positive(v) for v in sigmas)):
+            raise ConfigError(f"BackendConfig.prior_sigmas: {sigmas!r} "
+                              "(must be a tuple (rad, m) of two finite numbers > 0)")
+
+
+def _is_positive(value) -> bool:
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, bool) and bool(np.isfinite(value)) and value > 0)
 
 
 @contextmanager

@@ -21,18 +21,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import typing
 from pathlib import Path
 
 import yaml
 
-from slam.errors import SlamError
+from slam.errors import ConfigError
 from slam.frontend import TrackingLevel
 from slam.pipeline import PipelineConfig
 
-
-class ConfigError(SlamError):
-    """A configuration file or value is invalid."""
+# ConfigError lives in slam.errors (the config dataclasses raise it from __post_init__,
+# and slam.pipeline cannot import this module); re-exported here for existing callers.
+__all__ = ["ConfigError", "config_from_dict", "config_to_dict", "dump_config", "load_config"]
 
 
 def _build(cls, data, where: str):
@@ -42,6 +43,11 @@ def _build(cls, data, where: str):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; valid: {', '.join(sorted(fields))}")
+    missing = sorted(n for n, f in fields.items() if n not in data
+                     and f.default is dataclasses.MISSING
+                     and f.default_factory is dataclasses.MISSING)
+    if missing:
+        raise ConfigError(f"{where}: missing key(s) {missing}")
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():
@@ -80,7 +86,7 @@ def _coerce(value, hint, where: str):
     if hint in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        if hint is int and float(value) != int(value):
+        if hint is int and not (math.isfinite(value) and float(value) == int(value)):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return hint(value)
     if hint is str:
@@ -113,7 +119,11 @@ def load_config(path: str | Path, base: PipelineConfig | None = None) -> Pipelin
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid UTF-8 text (byte {exc.start}: "
+                          f"{exc.object[exc.start:exc.start + 1]!r})") from None
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:

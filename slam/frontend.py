@@ -30,10 +30,18 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from slam.errors import (
+    ConfigError,
+    ConfigNameError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_real,
+)
 from slam.geometry import orthonormalize, pose_distance, se3_exp, se3_inv, skew
 from slam.types import Correspondences
 from uncertainty import weights as uweights
-from uncertainty.errors import UnknownNameError
+from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.prediction import Prediction
 
 log = logging.getLogger(__name__)
@@ -41,6 +49,10 @@ log = logging.getLogger(__name__)
 
 #: Values of ``FrontendConfig.hole_fills``.
 HOLE_FILL_MODES: tuple[str, ...] = ("mask", "use")
+#: Values of ``FrontendConfig.robust`` (IRLS kernel of the dense alignment).
+ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "none")
+#: Values of ``FrontendConfig.sparse`` (when the ORB + PnP initialisation runs).
+SPARSE_MODES: tuple[str, ...] = ("auto", "always", "off")
 
 
 @dataclass(frozen=True)
@@ -48,6 +60,23 @@ class TrackingLevel:
     stride: int  # pixel subsample step at the tracking resolution
     max_dist: float  # metres; association gate on ||T p - q||
     iterations: int
+
+    def __post_init__(self) -> None:
+        check_int(self, "stride", ge=1)
+        check_real(self, "max_dist", gt=0)
+        check_int(self, "iterations", ge=1)
+
+
+def check_levels(obj, name: str) -> None:
+    """``obj.name`` is a non-empty tuple of ``TrackingLevel`` (coarse to fine)."""
+    value = getattr(obj, name)
+    where = f"{type(obj).__name__}.{name}"
+    if not isinstance(value, tuple) or not value:
+        raise ConfigError(f"{where}: {value!r} (must be a non-empty tuple of TrackingLevel)")
+    for k, level in enumerate(value):
+        if not isinstance(level, TrackingLevel):
+            raise ConfigError(f"{where}[{k}]: {type(level).__name__} value {level!r} "
+                              "(must be a TrackingLevel)")
 
 
 @dataclass(frozen=True)
@@ -94,6 +123,53 @@ class FrontendConfig:
     sparse_trigger_deg: float = 1.0
     sparse_disagreement_m: float = 0.005  # sparse vs dense poses further apart: try both
     sparse_disagreement_deg: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.scheme, str) or self.scheme not in uweights.SCHEMES:
+            raise ConfigNameError("FrontendConfig.scheme", self.scheme,
+                                  tuple(sorted(uweights.SCHEMES)))
+        self._check_scheme_options()
+        check_levels(self, "levels")
+        check_real(self, "max_normal_angle_deg", gt=0, le=180)
+        check_bool(self, "interpolate")
+        for name in ("interp_max_jump", "tangent_sigma", "info_sigma_ref", "min_depth",
+                     "convergence_eps", "kf_max_translation", "kf_max_rotation_deg",
+                     "sparse_trigger_m", "sparse_trigger_deg", "sparse_disagreement_m",
+                     "sparse_disagreement_deg"):
+            check_real(self, name, ge=0)
+        check_choice(self, "hole_fills", HOLE_FILL_MODES)
+        check_choice(self, "robust", ROBUST_KERNELS)
+        check_real(self, "robust_k", gt=0)
+        check_int(self, "min_inliers", ge=1)
+        for name in ("min_inlier_fraction", "kf_min_overlap"):
+            check_real(self, name, ge=0, le=1)
+        check_real(self, "max_condition", ge=1)  # a condition number is >= 1
+        check_int(self, "orb_features", ge=1)
+        check_real(self, "pnp_reprojection_px", gt=0)
+        check_int(self, "pnp_min_inliers", ge=1)
+        check_choice(self, "sparse", SPARSE_MODES)
+
+    def _check_scheme_options(self) -> None:
+        """``scheme_options``: a tuple of (name, value) pairs, each name an option of some
+        scheme in ``uncertainty.weights.SCHEMES`` (not necessarily of ``scheme``:
+        ``slam.pipeline.with_scheme`` may switch the scheme of a loaded config; the scheme
+        in use rejects options it does not know when it computes), each value checked by
+        ``uncertainty.weights`` (type, finite, range)."""
+        where = "FrontendConfig.scheme_options"
+        opts = self.scheme_options
+        if not isinstance(opts, tuple) or not all(
+                isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str) for p in opts):
+            raise ConfigError(f"{where}: {opts!r} (must be a tuple of (name, value) pairs)")
+        for name, value in opts:
+            owners = [s for s in uweights.SCHEMES.values() if name in s.options]
+            if not owners:
+                valid = sorted({o for s in uweights.SCHEMES.values() for o in s.options})
+                raise ConfigError(f"{where}: unknown option {name!r}; valid: {', '.join(valid)}")
+            scheme = next((s for s in owners if s is uweights.SCHEMES[self.scheme]), owners[0])
+            try:
+                uweights._check_options(scheme.name, scheme.options, {name: value})
+            except UncertaintyError as exc:
+                raise ConfigError(f"{where}: {exc}") from None
 
 
 @dataclass
@@ -493,7 +569,7 @@ class Tracker:
             elif c.robust == "cauchy":
                 w_rob = 1.0 / (1.0 + (e / k) ** 2)
             else:
-                raise ValueError(f"unknown robust kernel {c.robust!r}; valid: huber, cauchy, none")
+                raise UnknownNameError("robust kernel", c.robust, ROBUST_KERNELS)
             W = W * w_rob[:, None, None]
             Wr = Wr * w_rob[:, None]
         # J = R [-[p]x, I];  H = sum J^T W J,  b = sum J^T W r

@@ -20,11 +20,22 @@ import numpy as np
 
 from datasets.frame import Frame
 from slam.backend import BackendConfig, PoseGraph
-from slam.frontend import FrontendConfig, Keyframe, Tracker, TrackingLevel, TrackResult
+from slam.errors import check_bool, check_choice, check_int, check_real, check_type
+from slam.frontend import (
+    FrontendConfig,
+    Keyframe,
+    Tracker,
+    TrackingLevel,
+    TrackResult,
+    check_levels,
+)
 from slam.geometry import orthonormalize, pose_distance, se3_inv
 from slam.types import Constraint
 
 log = logging.getLogger(__name__)
+
+#: Values of ``PipelineConfig.stamp``: the clock that stamps a frame's pose.
+STAMP_CLOCKS: tuple[str, ...] = ("depth", "rgb")
 
 
 @dataclass(frozen=True)
@@ -45,6 +56,18 @@ class LoopConfig:
         TrackingLevel(stride=4, max_dist=0.08, iterations=4),
         TrackingLevel(stride=4, max_dist=0.04, iterations=2),
     )
+
+    def __post_init__(self) -> None:
+        check_bool(self, "enabled")
+        check_real(self, "max_dist", gt=0)
+        check_real(self, "max_angle_deg", gt=0, le=180)
+        check_int(self, "min_gap", ge=1)
+        check_int(self, "every", ge=1)
+        check_int(self, "max_candidates", ge=1)
+        check_int(self, "min_matches", ge=0)
+        check_real(self, "min_inlier_fraction", ge=0, le=1)
+        check_real(self, "max_rmse", gt=0)
+        check_levels(self, "levels")
 
 
 @dataclass(frozen=True)
@@ -68,6 +91,17 @@ class PipelineConfig:
     stamp: str = "depth"
     prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
     marginals: bool = False  # compute every keyframe's 6x6 marginal covariance at the end
+
+    def __post_init__(self) -> None:
+        check_type(self, "frontend", FrontendConfig)
+        check_type(self, "backend", BackendConfig)
+        check_type(self, "loops", LoopConfig)
+        check_real(self, "lost_sigma_rot", gt=0)
+        check_real(self, "lost_sigma_trans", gt=0)
+        check_bool(self, "track_memory")
+        check_choice(self, "stamp", STAMP_CLOCKS)
+        check_int(self, "prefetch", ge=0)
+        check_bool(self, "marginals")
 
 
 @dataclass(frozen=True)
