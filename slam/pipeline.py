@@ -257,11 +257,7 @@ class Session:
 
     def __init__(self, config: PipelineConfig | None = None, *,
                  trajectory_path: str | Path | None = None):
-        config = config or PipelineConfig()
-        if config.stamp not in ("depth", "rgb"):
-            from slam.errors import SlamError
-
-            raise SlamError(f"PipelineConfig.stamp: unknown {config.stamp!r}; valid: depth, rgb")
+        config = config or PipelineConfig()  # validated where it was built
         self.config = config
         self.tracker = Tracker(config.frontend)
         self.graph = PoseGraph(config.backend)
