@@ -511,7 +511,7 @@ def train_backbone(*, train: FrameSet, val: FrameSet | None, config: BackboneTra
     step = 0
     state_path = Path(work_dir) / "backbone_state.pt" if work_dir is not None else None
     if state_path is not None and state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
@@ -840,7 +840,7 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
     if config.kind == "ensemble":
         done = 0
         if state_path is not None and state_path.is_file():
-            state = torch.load(state_path, map_location="cpu", weights_only=False)
+            state = torch.load(state_path, map_location="cpu", weights_only=True)
             model.load_state_dict(state["model"])
             done, history = state["done"], state["history"]
             t0 -= history["time_s"]

@@ -197,3 +197,17 @@ def test_save_model_writes_a_verifiable_manifest(tmp_path):
     with pytest.raises(CheckpointError, match=r"sha256 mismatch, expected [0-9a-f]{64}, "
                                               r"got [0-9a-f]{64}"):
         load_verified_state("hetero", tmp_path)
+
+
+def test_ensemble_resume_reads_its_state_with_weights_only(tiny_features, tmp_path):
+    """The resumable state holds safe types only (torch.load(weights_only=True))."""
+    head = HeadConfig(in_channels=TINY.feature_channels, hidden=8, num_layers=1, upsample=8)
+    cfg = HeadTrainConfig(kind="ensemble", head=head, epochs=2, batch=3, base_lr=3e-2,
+                          ensemble_k=2)
+    torch.manual_seed(cfg.seed)
+    first, _ = train_head(train=tiny_features, val=None, config=cfg, work_dir=tmp_path)
+    state = torch.load(tmp_path / "ensemble_state.pt", map_location="cpu", weights_only=True)
+    assert state["done"] == 2
+    again, hist = train_head(train=tiny_features, val=None, config=cfg, work_dir=tmp_path)
+    for (k, a), b in zip(first.state_dict().items(), again.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=k)  # both members came from the state file
