@@ -239,6 +239,8 @@ def read_trajectory(
         names file, line and text), TimestampError (not strictly increasing).
     """
     path = Path(path)
+    if duplicates not in ("error", "keep_last"):
+        raise DatasetError(f"duplicates must be 'error' or 'keep_last', got {duplicates!r}")
     rows: list[list[float]] = []
     line_nos: list[int] = []
     for line_no, line in enumerate(_read_lines(path), start=1):
@@ -270,8 +272,6 @@ def read_trajectory(
             keep[repeated] = False
             data = data[keep]
             line_nos = [n for n, k in zip(line_nos, keep) if k]
-    elif duplicates != "error":
-        raise DatasetError(f"duplicates must be 'error' or 'keep_last', got {duplicates!r}")
     _check_increasing(path, data[:, 0].tolist(), line_nos)
     q = data[:, 4:] / np.abs(data[:, 4:]).max(axis=1, keepdims=True, initial=0.0)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
@@ -686,6 +686,8 @@ class TumSequence:
 
     Ground truth (``groundtruth.txt``, optional) is interpolated at each rgb time with
     ``interpolate_poses(max_gap=gt_max_gap)``; ``Frame.T_w_c`` is None where that is not ok.
+    A ground truth without poses is ignored (with a warning); one with a single pose is a
+    ``DatasetError`` naming the file (evaluation needs at least 2).
     """
 
     def __init__(
@@ -745,6 +747,9 @@ class TumSequence:
             gt_t, gt_T = read_trajectory(gt_file, duplicates="keep_last")
             if gt_t.size == 0:
                 logger.warning("%s has no poses; frames get no ground truth", gt_file)
+            elif gt_t.size < 2:
+                raise DatasetError(
+                    f"{gt_file}: {gt_t.size} pose; at least 2 are needed to evaluate")
             else:
                 gt_t.setflags(write=False)
                 gt_T.setflags(write=False)

@@ -37,6 +37,7 @@ from enum import Enum
 from typing import ClassVar
 
 import numpy as np
+from evo import EvoException
 from evo.core import metrics
 from evo.core.trajectory import PoseTrajectory3D
 
@@ -46,6 +47,20 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_DIFF = 0.02  # s, TUM's association window
 MIN_MATCHED = 3  # poses; fewer cannot fix an SE(3)/Sim(3) alignment
+
+# What ``evaluate`` can raise on degenerate input: the project's own checks, evo's
+# exceptions (sync, geometry, metrics, trajectory) and a singular linear system.
+EVALUATION_FAILURES: tuple[type[BaseException], ...] = (
+    EvaluationError, EvoException, np.linalg.LinAlgError,
+)
+
+
+def failure_reason(exc: BaseException) -> str:
+    """One line naming why an evaluation failed: the message, with evo's class name."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, EvaluationError):
+        return text
+    return f"{type(exc).__name__}: {text}"
 
 
 class Alignment(Enum):
@@ -294,7 +309,13 @@ def ate(
     S = np.eye(4)
     s = 1.0
     if mode is not Alignment.NONE:
-        R, t, s = aligned.align(traj_gt, correct_scale=mode is Alignment.SIM3)
+        try:
+            R, t, s = aligned.align(traj_gt, correct_scale=mode is Alignment.SIM3)
+        except (EvoException, np.linalg.LinAlgError) as exc:
+            raise EvaluationError(
+                f"{mode.value} alignment over {idx_est.size} matched poses failed "
+                f"({' '.join(str(exc).split())}); does either trajectory move?"
+            ) from exc
         s = float(s)
         S[:3, :3] = s * R
         S[:3, 3] = t

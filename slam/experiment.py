@@ -4,8 +4,11 @@ a table, JSON and plots. Callable without the command line (``run_tum.py`` wraps
 Output layout under ``out_dir``::
 
     <scheme>/trajectory.txt   TUM format, every frame (written during the run, then optimised)
-    results.json              per scheme: ate_rmse, rpe_trans_rmse, fps, keyframes, ... (atomic,
-                              rewritten after each scheme so an interrupted run keeps the rest)
+    results.json              per scheme: ate_rmse, rpe_trans_rmse, fps, keyframes, lost_frames
+                              (frames without tracking), lost_spans ([first, last] frame
+                              indices), ... (atomic, rewritten after each scheme so an
+                              interrupted run keeps the rest); a scheme whose evaluation
+                              fails gets "evaluation_error" (one line) instead of metrics
     results.md                the comparison table
     config.yaml               the resolved pipeline configuration (also in results.json)
     trajectories.png, ate_over_time.png, schemes.png
@@ -189,9 +192,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         finally:
             if cb is not None and hasattr(cb, "close"):
                 cb.close()
+        spans = lost_spans(res.events, len(res.timestamps))
         metrics = {"fps": res.fps, "keyframes": res.keyframes,
                    "loop_closures": res.loop_closures, "frames": len(res.timestamps),
-                   "lost_frames": sum(e.kind == "lost" for e in res.events),
+                   "lost_frames": sum(last - first + 1 for first, last in spans),
+                   "lost_spans": spans,
                    "recoveries": [e.frame_index for e in res.events if e.kind == "recovered"],
                    "seconds": res.seconds}
         # The prediction is shared (cached); the per-scheme cost is tracking and backend.
@@ -200,12 +205,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         metrics["predict_seconds"] = predict_seconds
         metrics["tracking_fps"] = (len(res.timestamps) / tracking_seconds
                                    if tracking_seconds > 0 else None)
-        if gt is not None:
-            tm = evaluation.evaluate(res.timestamps, res.T_w_c, gt[0], gt[1])
-            metrics.update(tm.to_dict())
-            runs[scheme] = SchemeRun(scheme, res, metrics | {"_tm": tm})
-        else:
-            runs[scheme] = SchemeRun(scheme, res, metrics)
+        tm = _evaluate_scheme(evaluation, scheme, res, gt, metrics) if gt is not None else None
+        runs[scheme] = SchemeRun(scheme, res, metrics if tm is None else metrics | {"_tm": tm})
         results[scheme] = metrics
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
         log.info("%s: %s", scheme, {k: metrics.get(k) for k in TABLE_COLUMNS})
@@ -219,12 +220,61 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     if header.get("default_scheme"):
         note = (f"Default scheme of predictor `{header['predictor']}`: "
                 f"`{header['default_scheme']}` (`uncertainty.weights.DEFAULT_SCHEMES`).\n\n")
-    write_text_atomic(out_dir / "results.md", f"# {header['sequence']}\n\n{note}{table}\n")
-    if gt is not None and runs:
+    failed = "".join(f"- `{name}`: evaluation failed: {r['evaluation_error']}\n"
+                     for name, r in results.items() if r.get("evaluation_error"))
+    if failed:
+        failed = "\n" + failed
+    write_text_atomic(out_dir / "results.md",
+                      f"# {header['sequence']}\n\n{note}{table}{failed}\n")
+    if gt is not None and any("_tm" in run.metrics for run in runs.values()):
         from slam import plotting
 
         _plots(out_dir, gt, runs, results, plotting)
     return results
+
+
+def lost_spans(events: Sequence, n_frames: int) -> list[list[int]]:
+    """Frames without tracking, as ``[first, last]`` frame-index spans (inclusive).
+
+    A span starts at a "lost" event's frame and ends before the next "recovered" event's
+    frame, or at the last frame (``n_frames - 1``) when tracking never recovers. A "lost"
+    event while already lost continues the span; a "recovered" one while tracking is ignored.
+
+    Args:
+        events: ``TrackingEvent``-like objects (``kind``, ``frame_index``), in run order.
+        n_frames: frames processed in the run.
+    """
+    spans: list[list[int]] = []
+    start: int | None = None
+    for event in events:
+        if event.kind == "lost" and start is None:
+            start = int(event.frame_index)
+        elif event.kind == "recovered" and start is not None:
+            end = int(event.frame_index) - 1
+            if end >= start:
+                spans.append([start, end])
+            start = None
+    if start is not None:
+        spans.append([start, max(start, int(n_frames) - 1)])
+    return spans
+
+
+def _evaluate_scheme(evaluation, scheme: str, res: RunResult, gt, metrics: dict):
+    """Score one scheme's trajectory into ``metrics``; on a degenerate evaluation record
+    ``metrics["evaluation_error"]`` (one line), warn and return None instead of raising."""
+    try:
+        tm = evaluation.evaluate(res.timestamps, res.T_w_c, gt[0], gt[1])
+        scalars = tm.to_dict()
+        # What the plots read: checked here so that a failure skips this scheme only.
+        if np.asarray(tm.t_matched).size == 0:
+            raise evaluation.EvaluationError("no matched poses to plot")
+    except evaluation.EVALUATION_FAILURES as exc:
+        reason = evaluation.failure_reason(exc)
+        log.warning("%s: evaluation failed, no metrics for this scheme: %s", scheme, reason)
+        metrics["evaluation_error"] = reason
+        return None
+    metrics.update(scalars)
+    return tm
 
 
 def _plots(out_dir: Path, gt, runs: dict[str, SchemeRun], results, plotting) -> None:
