@@ -747,9 +747,9 @@ class TumSequence:
             gt_t, gt_T = read_trajectory(gt_file, duplicates="keep_last")
             if gt_t.size == 0:
                 logger.warning("%s has no poses; frames get no ground truth", gt_file)
-            elif gt_t.size < 2:
-                raise DatasetError(
-                    f"{gt_file}: {gt_t.size} pose; at least 2 are needed to evaluate")
+            elif gt_t.size < 2:  # tracking still runs; there is nothing to evaluate against
+                logger.warning("%s: %d pose; at least 2 are needed to evaluate, so frames get "
+                               "no ground truth", gt_file, gt_t.size)
             else:
                 gt_t.setflags(write=False)
                 gt_T.setflags(write=False)

@@ -83,18 +83,18 @@ def test_motionless_ground_truth_is_an_evaluation_error():
         evaluation.evaluate(t, T, t, T)
 
 
-def test_one_pose_ground_truth_names_the_file(synthetic_small, tmp_path):
+def test_one_pose_ground_truth_names_the_file(synthetic_small, tmp_path, caplog):
     seq_dir = tmp_path / "seq"
     shutil.copytree(synthetic_small, seq_dir)
     gt_t, gt_T = read_trajectory(seq_dir / "groundtruth.txt")
     write_trajectory(seq_dir / "groundtruth.txt", gt_t[:1], gt_T[:1])
     t, T = read_trajectory(seq_dir / "groundtruth.txt", duplicates="keep_last")
     assert t.shape == (1,) and T.shape == (1, 4, 4)  # reading alone is fine
-    with pytest.raises(DatasetError) as info:
-        TumSequence(seq_dir, max_frames=2)
-    msg = str(info.value)
-    assert "groundtruth.txt: 1 pose; at least 2 are needed to evaluate" in msg
-    assert "duplicates" not in msg
+    with caplog.at_level("WARNING", logger="datasets.tum"):
+        seq = TumSequence(seq_dir, max_frames=2)  # tracking still runs, without ground truth
+    assert not seq.has_groundtruth
+    assert "groundtruth.txt: 1 pose; at least 2 are needed to evaluate" in caplog.text
+    assert "duplicates" not in caplog.text
 
 
 def test_bad_duplicates_option_still_rejected(tmp_path):
