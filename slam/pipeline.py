@@ -488,6 +488,10 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     except BaseException:
         session.abort()
         raise
+    finally:
+        # Stop the read-ahead thread now, not at garbage collection: a thread left blocked
+        # at interpreter exit aborted the process ("terminate called ...", exit 134).
+        source.close()
 
 
 def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyframe],

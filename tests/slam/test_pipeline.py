@@ -229,3 +229,20 @@ def test_session_without_frames_is_a_clear_error(tmp_path):
     with pytest.raises(SlamError, match="no frames"):
         session.finish()
     session.abort()  # idempotent after an error
+
+
+def test_an_error_inside_the_loop_stops_the_read_ahead_thread(synthetic_small):
+    """An exception in the tracking thread (here from the progress callback) must stop the
+    read-ahead thread at once, not leave it blocked until garbage collection."""
+    import threading
+
+    def progress(count, result):
+        if count == 3:
+            raise RuntimeError("boom")
+
+    seq = TumSequence(synthetic_small, max_frames=30)
+    with pytest.raises(RuntimeError, match="boom") as info:
+        run_slam(seq, make_predictor("sensor"), PipelineConfig(prefetch=2), progress=progress)
+    assert info.value is not None  # the traceback (and its frames) is still alive here
+    alive = [t for t in threading.enumerate() if t.name == "frame-prefetch" and t.is_alive()]
+    assert not alive
