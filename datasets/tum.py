@@ -318,10 +318,23 @@ def _format_lines(t: np.ndarray, T: np.ndarray) -> str:
     )
 
 
+def _process_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: Mode of the files the project writes: ``0o666`` less the process umask (read at import),
+#: as ``open()`` would give them. ``tempfile.mkstemp`` creates 0600 files, so atomic writers
+#: set this mode on their temporary file before it replaces the target.
+FILE_MODE = 0o666 & ~_process_umask()
+
+
 def _atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to a temp file in ``path``'s folder, fsync, then ``os.replace``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, FILE_MODE)
     try:
         with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
             f.write(text)
