@@ -8,7 +8,6 @@ import subprocess
 import sys
 
 
-
 def test_written_files_get_the_umask_mode(tmp_path):
     # A fresh interpreter with a known umask: the mode is read at import.
     code = (
