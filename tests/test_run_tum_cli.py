@@ -187,3 +187,20 @@ def test_an_interrupt_stops_cleanly_with_the_partial_trajectory(synthetic_small,
     # The lock went with the process: the folder is free for the next run.
     with open(out / ".lock", "a+", encoding="utf-8") as lock:
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_two_processes_generating_the_default_sequence_share_it(tmp_path):
+    """The second generator waits for the first and reuses its sequence."""
+    code = ("import sys; sys.path.insert(0, sys.argv[2]); import run_tum; "
+            "print(run_tum.default_sequence(__import__('pathlib').Path(sys.argv[1]), 4, False))")
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), str(REPO)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+    folders = {out.strip().splitlines()[-1] for out, _ in outs}
+    assert len(folders) == 1
+    folder = Path(folders.pop())
+    assert (folder / ".complete").is_file()
+    assert len((folder / "rgb.txt").read_text().split("\n")) >= 4
