@@ -100,7 +100,7 @@ def test_run_tum_default_generates_and_caches_the_synthetic_sequence(tmp_path):
             "--schemes", "sensor")
     proc = _run(*args)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    folders = list(cache.iterdir())
+    folders = [p for p in cache.iterdir() if not p.name.startswith(".")]  # not the lock
     assert len(folders) == 1 and (folders[0] / ".complete").is_file()
     stamp = (folders[0] / "rgb.txt").stat().st_mtime
     proc = _run(*args)  # second run reuses the cache

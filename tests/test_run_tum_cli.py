@@ -197,7 +197,7 @@ def test_two_processes_generating_the_default_sequence_share_it(tmp_path):
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]
-    for p, (out, err) in zip(procs, outs):
+    for p, (_, err) in zip(procs, outs):
         assert p.returncode == 0, err[-2000:]
     folders = {out.strip().splitlines()[-1] for out, _ in outs}
     assert len(folders) == 1
