@@ -345,15 +345,22 @@ def _sensor_cov_rows(
     pts: np.ndarray, f: float, sigma_px: float, axial_coeff: float, axial_floor: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Packed rows (6, N) of ``sensor_covariance`` from point rows (3, N), and ok (N,)."""
+    x, y, z, inv_n2, ok = _point_rows(pts)
+    var_lat = (z * (sigma_px / f)) ** 2
+    var_axial = (axial_coeff * z * z) ** 2 + axial_floor**2
+    return _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat), ok
+
+
+def _point_rows(pts: np.ndarray):
+    """Point rows (3, N) -> x, y, z (invalid points replaced by (0, 0, 1)), 1 / |p|^2 and
+    ok (N,): finite with z > 0."""
     x, y, z = pts
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         ok = np.isfinite(x + y + z) & (z > 0)
         if not np.all(ok):
             x, y, z = np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 1.0)
         inv_n2 = 1.0 / (x * x + y * y + z * z)
-    var_lat = (z * (sigma_px / f)) ** 2
-    var_axial = (axial_coeff * z * z) ** 2 + axial_floor**2
-    return _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat), ok
+    return x, y, z, inv_n2, ok
 
 
 def _ray_aligned_rows(x, y, z, inv_n2, var_axial, var_lat) -> np.ndarray:
@@ -375,12 +382,8 @@ def _axial_rows(points: np.ndarray, cov: np.ndarray, *, sigma_floor: float, f: f
     (3, N): axial variance ``1 / (d^T (S + floor^2 I)^-1 d)`` -- the precision along the ray,
     the part of S that same-pixel labels identify -- and the ``sensor`` scheme's lateral
     variance ``(z sigma_px / f)^2 + floor^2``."""
-    x, y, z = points
+    x, y, z, inv_n2, ok = _point_rows(points)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        ok = np.isfinite(x + y + z) & (z > 0)
-        if not np.all(ok):
-            x, y, z = np.where(ok, x, 0.0), np.where(ok, y, 0.0), np.where(ok, z, 1.0)
-        inv_n2 = 1.0 / (x * x + y * y + z * z)
         reg = np.array(cov, dtype=np.float64, copy=True)
         reg[:3] += sigma_floor**2
         inv, inv_ok = _inv_rows(reg)
