@@ -353,11 +353,7 @@ class Tracker:
     def __init__(self, config: FrontendConfig | None = None):
         self.config = config or FrontendConfig()
         self.sparse = SparseMatcher(self.config.orb_features)
-        if self.config.scheme not in uweights.SCHEMES:  # fail early, listing valid names
-            raise UnknownNameError("weighting scheme", self.config.scheme, uweights.SCHEMES)
-        if self.config.hole_fills not in HOLE_FILL_MODES:
-            raise UnknownNameError("frontend.hole_fills", self.config.hole_fills,
-                                   HOLE_FILL_MODES)
+        # scheme, hole_fills, ...: FrontendConfig validates itself when it is built.
 
     def prepare(self, pred: Prediction) -> Prediction:
         """The prediction as tracking sees it: hole fills left out with ``hole_fills="mask"``.
