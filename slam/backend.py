@@ -343,6 +343,30 @@ class PoseGraph:
                 self._marginals = gtsam.Marginals(self._graph, self._estimate)
         return self._marginals.marginalCovariance(_key(kf_id))
 
+    def current_marginal(self, kf_id: int) -> np.ndarray:
+        """(6, 6) marginal covariance of ``T_w_c`` of a keyframe from iSAM2's Bayes tree at
+        its current estimate (cheap; for the incremental per-frame covariances). All-NaN
+        while the keyframe is not in iSAM2 yet."""
+        self._check_known(kf_id)
+        if int(kf_id) in self._pending_values:
+            return np.full((6, 6), np.nan)
+        with _gtsam_errors("iSAM2 marginal covariance"):
+            return self._isam.marginalCovariance(_key(kf_id))
+
+    def joint_covariance(self, kf_ids: list[int]) -> np.ndarray:
+        """(6n, 6n) joint marginal covariance of the keyframes ``kf_ids`` (distinct, in that
+        order) from ``gtsam.Marginals`` over the whole graph at the current estimate."""
+        for k in kf_ids:
+            self._check_known(k)
+        if len(set(kf_ids)) != len(kf_ids):
+            raise SlamError(f"joint_covariance: keyframes must be distinct, got {kf_ids}")
+        if len(kf_ids) == 1:
+            return self.marginal_covariance(kf_ids[0])
+        self.marginal_covariance(kf_ids[0])  # builds (and caches) the Marginals
+        keys = gtsam.KeyVector([_key(k) for k in kf_ids])
+        with _gtsam_errors("joint marginal covariance"):
+            return self._marginals.jointMarginalCovariance(keys).fullMatrix()
+
     def loop_candidates(
         self, kf_id: int, max_dist_m: float, max_angle_deg: float, min_gap: int
     ) -> list[int]:

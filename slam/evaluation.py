@@ -695,6 +695,11 @@ COLUMNS: dict[str, Column] = {
         Column("rpe_rot_rmse_per_s", "RPE rot RMSE per s (deg)", ".3f"),
         Column("n_matched", "matched poses", "d", None),
         Column("scale", "scale", ".4f", None),
+        # Pose-covariance calibration (slam.covariance): 1 is calibrated, no best marked.
+        Column("nees_mean", "NEES/dof 1 s (mean)", ".2f", None),
+        Column("nees_median", "NEES/dof 1 s (median)", ".2f", None),
+        Column("nees_inside_95", "inside 95 % bound (1 s)", ".2f", None),
+        Column("nees_frame_mean", "NEES/dof per frame (mean)", ".2f", None),
         # Run statistics that the experiment runner reports next to the metrics.
         Column("fps", "speed (frames/s)", ".1f", "higher"),
         Column("keyframes", "keyframes", "d", None),

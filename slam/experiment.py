@@ -38,7 +38,8 @@ from uncertainty import weights as uweights
 log = logging.getLogger(__name__)
 
 TABLE_COLUMNS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse", "rpe_trans_rmse_per_s",
-                 "tracking_fps", "keyframes", "loop_closures", "lost_frames")
+                 "nees_mean", "nees_inside_95", "tracking_fps", "keyframes", "loop_closures",
+                 "lost_frames")
 DEFAULT_CACHE_FRAMES = 400  # ~5 MB per 320x240 NIW Prediction: ~2 GB at the limit
 
 
@@ -188,7 +189,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         predict_before = predictor.predict_seconds
         try:
             res = run_slam(sequence, predictor, with_scheme(config, scheme),
-                           trajectory_path=out_dir / scheme / "trajectory.txt", progress=cb)
+                           trajectory_path=out_dir / scheme / "trajectory.txt",
+                           covariance_path=out_dir / scheme / "covariances.txt", progress=cb)
         finally:
             if cb is not None and hasattr(cb, "close"):
                 cb.close()
@@ -206,7 +208,15 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         metrics["tracking_fps"] = (len(res.timestamps) / tracking_seconds
                                    if tracking_seconds > 0 else None)
         tm = _evaluate_scheme(evaluation, scheme, res, gt, metrics) if gt is not None else None
-        runs[scheme] = SchemeRun(scheme, res, metrics if tm is None else metrics | {"_tm": tm})
+        if gt is not None and res.relative_covariances is not None:
+            nees = _nees(res, gt, metrics)
+            if nees:
+                metrics["_nees"] = nees
+        nees_series = metrics.pop("_nees", None)
+        private = {"_tm": tm} if tm is not None else {}
+        if nees_series:
+            private["_nees"] = nees_series
+        runs[scheme] = SchemeRun(scheme, res, metrics | private)
         results[scheme] = metrics
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
         log.info("%s: %s", scheme, {k: metrics.get(k) for k in TABLE_COLUMNS})
@@ -277,6 +287,24 @@ def _evaluate_scheme(evaluation, scheme: str, res: RunResult, gt, metrics: dict)
     return tm
 
 
+def _nees(res: RunResult, gt, metrics: dict) -> dict:
+    """Calibration of the run's pose covariances against ground truth into ``metrics``:
+    ``nees_mean`` / ``nees_median`` (NEES / 6) and ``nees_inside_95`` over 1 s intervals,
+    the same with ``nees_frame_`` for consecutive frames (``slam.covariance``). Returns the
+    per-interval (times, NEES) series for the plot."""
+    from slam.covariance import nees_report
+
+    series = {}
+    for name, pairs in res.relative_covariances.items():
+        report = nees_report(pairs, gt[0], gt[1], name)
+        prefix = "nees_" if name == "1s" else f"nees_{name}_"
+        for key, value in report.summary().items():
+            metrics[prefix + key[len("nees_"):]] = value
+        if report.nees.size:
+            series[name] = (report.t, report.nees)
+    return series
+
+
 def _plots(out_dir: Path, gt, runs: dict[str, SchemeRun], results, plotting) -> None:
     gt_xyz = np.asarray(gt[1])[:, :3, 3]
     estimates, times, errors = {}, {}, {}
@@ -293,3 +321,7 @@ def _plots(out_dir: Path, gt, runs: dict[str, SchemeRun], results, plotting) -> 
     plotting.plot_error_over_time(out_dir / "ate_over_time.png", times, errors)
     plotting.plot_scheme_bars(out_dir / "schemes.png", results,
                               metrics=("ate_rmse", "rpe_trans_rmse"))
+    nees = {name: run.metrics["_nees"] for name, run in runs.items() if "_nees" in run.metrics}
+    if nees:
+        plotting.plot_nees_over_time(out_dir / "nees_over_time.png", nees,
+                                     title="pose-covariance calibration (relative pose NEES)")

@@ -20,7 +20,15 @@ import numpy as np
 
 from datasets.frame import Frame
 from slam.backend import BackendConfig, PoseGraph
-from slam.errors import check_bool, check_choice, check_int, check_real, check_type
+from slam.covariance import (
+    CovarianceWriter,
+    RelativeCovariance,
+    compose_frame_covariance,
+    covariance_from_information,
+    interval_pairs,
+    relative_covariance,
+)
+from slam.errors import SlamError, check_bool, check_choice, check_int, check_real, check_type
 from slam.frontend import (
     FrontendConfig,
     Keyframe,
@@ -70,6 +78,10 @@ class LoopConfig:
         check_levels(self, "levels")
 
 
+#: Intervals of the relative-pose NEES: consecutive frames, and 1 second.
+NEES_INTERVALS: dict[str, float | None] = {"frame": None, "1s": 1.0}
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
@@ -90,7 +102,10 @@ class PipelineConfig:
     # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
     stamp: str = "depth"
     prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
-    marginals: bool = False  # compute every keyframe's 6x6 marginal covariance at the end
+    # Every frame's 6x6 pose covariance (slam.covariance): written incrementally from iSAM2's
+    # marginals, finally from the batch solution's; plus the relative-pose covariances of
+    # consecutive frames and of 1 s intervals (joint marginals) for the NEES evaluation.
+    covariances: bool = True
 
     def __post_init__(self) -> None:
         check_type(self, "frontend", FrontendConfig)
@@ -101,7 +116,7 @@ class PipelineConfig:
         check_bool(self, "track_memory")
         check_choice(self, "stamp", STAMP_CLOCKS)
         check_int(self, "prefetch", ge=0)
-        check_bool(self, "marginals")
+        check_bool(self, "covariances")
 
 
 @dataclass(frozen=True)
@@ -129,6 +144,11 @@ class RunResult:
         peak_memory_mb: peak traced Python memory if requested, else None.
         keyframe_covariances: kf_id -> (6, 6) marginal covariance of T_w_kf in GTSAM's
             [rotation, translation] tangent order (rad^2, m^2), if requested, else None.
+        covariances: (N, 6, 6) every frame's pose covariance (``slam.covariance``; NaN
+            where undefined), if requested, else None.
+        relative_covariances: interval name ("frame", "1s") -> predicted covariances of the
+            relative poses over that interval (``slam.covariance.RelativeCovariance``), if
+            requested, else None.
     """
 
     timestamps: np.ndarray
@@ -141,6 +161,8 @@ class RunResult:
     events: tuple[TrackingEvent, ...]
     peak_memory_mb: float | None = None
     keyframe_covariances: dict[int, np.ndarray] | None = None
+    covariances: np.ndarray | None = None
+    relative_covariances: dict[str, list] | None = None
 
     @property
     def fps(self) -> float:
@@ -256,12 +278,19 @@ class Session:
     """
 
     def __init__(self, config: PipelineConfig | None = None, *,
-                 trajectory_path: str | Path | None = None):
+                 trajectory_path: str | Path | None = None,
+                 covariance_path: str | Path | None = None):
         config = config or PipelineConfig()  # validated where it was built
         self.config = config
         self.tracker = Tracker(config.frontend)
         self.graph = PoseGraph(config.backend)
         self._writer = _Writer(trajectory_path)
+        self._cov_writer = None
+        if config.covariances and covariance_path is not None:
+            Path(covariance_path).parent.mkdir(parents=True, exist_ok=True)
+            self._cov_writer = CovarianceWriter(covariance_path)
+        self._track_covs: list[np.ndarray] = []  # covariance of T_kf_c per frame
+        self._kf_marginals: dict[int, np.ndarray] = {}  # iSAM2 marginals since the last update
         self._memory = config.track_memory
         if self._memory:
             tracemalloc.start()
@@ -383,10 +412,36 @@ class Session:
         self._kf = new
         return self.graph.pose(new.kf_id), np.eye(4)
 
+    def _tracking_covariance(self, kf_id: int, result: TrackResult | None,
+                             new_keyframe: bool) -> np.ndarray:
+        """Covariance of the frame's T_kf_c: 0 for a keyframe itself, the deflated tracking
+        information's inverse, the motion-model sigmas when the pose was predicted, NaN
+        before the first keyframe."""
+        c = self.config
+        if kf_id < 0:
+            return np.full((6, 6), np.nan)
+        if new_keyframe:
+            return np.zeros((6, 6))
+        if result is not None and result.ok:
+            return covariance_from_information(result.info, c.backend.info_scale)
+        return np.diag([c.lost_sigma_rot**2] * 3 + [c.lost_sigma_trans**2] * 3)
+
+    def _current_covariance(self, kf_id: int, T_kf_c: np.ndarray, P_t: np.ndarray
+                            ) -> np.ndarray:
+        if kf_id < 0:
+            return np.full((6, 6), np.nan)
+        if kf_id not in self._kf_marginals:
+            try:
+                self._kf_marginals[kf_id] = self.graph.current_marginal(kf_id)
+            except SlamError as exc:
+                log.debug("keyframe %d: no iSAM2 marginal (%s)", kf_id, exc)
+                self._kf_marginals[kf_id] = np.full((6, 6), np.nan)
+        return compose_frame_covariance(T_kf_c, self._kf_marginals[kf_id], P_t)
+
     def _record(self, frame: Frame, kf_id: int, T_kf_c: np.ndarray, T_w_c: np.ndarray,
                 result: TrackResult | None, new_keyframe: bool, t0: float,
                 n_events: int) -> FrameResult:
-        """Bookkeeping after a frame: the motion model, the per-frame lists, the writer."""
+        """Bookkeeping after a frame: the motion model, the per-frame lists, the writers."""
         anchors = self._anchors
         if kf_id >= 0 and anchors and anchors[-1][0] == kf_id:
             self._velocity = orthonormalize(se3_inv(anchors[-1][1]) @ T_kf_c)
@@ -399,6 +454,13 @@ class Session:
         stamp = self._stamp_of(frame)
         self._stamps.append(stamp)
         anchors.append((kf_id, T_kf_c))
+        if self.config.covariances:
+            if new_keyframe:
+                self._kf_marginals.clear()  # the graph was updated
+            P_t = self._tracking_covariance(kf_id, result, new_keyframe)
+            self._track_covs.append(P_t)
+            if self._cov_writer is not None:
+                self._cov_writer.append(stamp, self._current_covariance(kf_id, T_kf_c, P_t))
         seconds = time.perf_counter() - t0
         self._frame_seconds.append(seconds)
         self._writer.append(stamp, T_w_c)
@@ -422,19 +484,22 @@ class Session:
     def finish(self) -> RunResult:
         """Final batch optimisation, optimised trajectory (file rewritten atomically)."""
         if not self._stamps:
-            from slam.errors import SlamError
-
             raise SlamError("the sequence yielded no frames")
         graph, config = self.graph, self.config
         if graph.num_keyframes > 1 and config.backend.final_batch:
             graph.optimize_batch()
         kf_poses = graph.poses() if graph.num_keyframes else {}
-        covariances = ({k: graph.marginal_covariance(k) for k in kf_poses}
-                       if config.marginals and kf_poses else None)
         T_final = np.stack([orthonormalize(kf_poses[k] @ T) if k >= 0 else T
                             for k, T in self._anchors])
+        kf_covs = frame_covs = relative = None
+        if config.covariances and kf_poses:
+            kf_covs, frame_covs, relative = self._final_covariances(T_final)
         seconds = time.perf_counter() - self._t_start
         self._writer.finish(np.asarray(self._stamps), T_final)
+        if self._cov_writer is not None:
+            self._cov_writer.rewrite(np.asarray(self._stamps), frame_covs)
+            self._cov_writer.close()
+            self._cov_writer = None
         peak = None
         if self._memory:
             peak = tracemalloc.get_traced_memory()[1] / 2**20
@@ -445,11 +510,60 @@ class Session:
                          loop_closures=graph.num_loop_closures, seconds=seconds,
                          frame_seconds=np.asarray(self._frame_seconds),
                          events=tuple(self._events), peak_memory_mb=peak,
-                         keyframe_covariances=covariances)
+                         keyframe_covariances=kf_covs, covariances=frame_covs,
+                         relative_covariances=relative)
+
+    def _final_covariances(self, T_w_c: np.ndarray):
+        """Keyframe marginals, every frame's covariance and the relative covariances of the
+        NEES intervals, from ``gtsam.Marginals`` at the final estimate (NaN, with a warning,
+        where GTSAM cannot compute them)."""
+        graph = self.graph
+        nan = np.full((6, 6), np.nan)
+        kf_covs: dict[int, np.ndarray] = {}
+        for k in graph.poses():
+            try:
+                kf_covs[k] = graph.marginal_covariance(k)
+            except SlamError as exc:
+                log.warning("keyframe %d: no marginal covariance (%s)", k, exc)
+                kf_covs[k] = nan
+        frame_covs = np.stack([
+            compose_frame_covariance(T_kc, kf_covs[k], P_t) if k >= 0 else nan
+            for (k, T_kc), P_t in zip(self._anchors, self._track_covs)])
+        joint: dict[tuple[int, int], np.ndarray] = {}
+
+        def joint_of(ka: int, kb: int) -> np.ndarray:
+            if (ka, kb) not in joint:
+                try:
+                    joint[(ka, kb)] = (kf_covs[ka] if ka == kb
+                                       else graph.joint_covariance([ka, kb]))
+                except SlamError as exc:
+                    log.warning("keyframes %d, %d: no joint covariance (%s)", ka, kb, exc)
+                    joint[(ka, kb)] = np.full((6, 6) if ka == kb else (12, 12), np.nan)
+            return joint[(ka, kb)]
+
+        stamps = np.asarray(self._stamps)
+        relative: dict[str, list] = {}
+        for name, interval in NEES_INTERVALS.items():
+            pairs = []
+            for a, b in interval_pairs(stamps, interval):
+                (ka, T_ka_a), (kb, T_kb_b) = self._anchors[a], self._anchors[b]
+                if ka < 0 or kb < 0:
+                    continue
+                T_a_b = se3_inv(T_w_c[a]) @ T_w_c[b]
+                P = relative_covariance(T_ka_a, T_kb_b, T_a_b, joint_of(ka, kb),
+                                        self._track_covs[a], self._track_covs[b],
+                                        same_keyframe=ka == kb)
+                pairs.append(RelativeCovariance(a, b, float(stamps[a]), float(stamps[b]),
+                                                T_a_b, P))
+            relative[name] = pairs
+        return kf_covs, frame_covs, relative
 
     def abort(self) -> None:
-        """Close the trajectory file (it keeps the poses written so far)."""
+        """Close the trajectory and covariance files (they keep what was written so far)."""
         self._writer.abort()
+        if self._cov_writer is not None:
+            self._cov_writer.close()
+            self._cov_writer = None
         if self._memory:
             tracemalloc.stop()
             self._memory = False
@@ -457,6 +571,7 @@ class Session:
 
 def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None = None, *,
              trajectory_path: str | Path | None = None,
+             covariance_path: str | Path | None = None,
              progress: Callable[[int, TrackResult | None], None] | None = None) -> RunResult:
     """Track ``frames`` with ``predictor``'s pointmaps and uncertainty; see module docstring.
 
@@ -465,9 +580,12 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         predictor: object with ``predict(frame) -> Prediction``.
         config: pipeline configuration (scheme name in ``config.frontend.scheme``).
         trajectory_path: TUM file written incrementally and finally after optimisation.
+        covariance_path: ``covariances.txt`` of every frame's pose covariance, written the
+            same way (``slam.covariance``; needs ``config.covariances``).
         progress: called after each frame with (frame count, tracking result or None).
     """
-    session = Session(config, trajectory_path=trajectory_path)
+    session = Session(config, trajectory_path=trajectory_path,
+                      covariance_path=covariance_path)
 
     def predicted(frames):
         # Prediction runs with the read-ahead, so a learned predictor (torch releases the

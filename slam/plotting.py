@@ -265,3 +265,47 @@ def plot_ratio_intervals(
         if title:
             _title(out, axes, title)
     return _result(out, axes)
+
+
+def plot_nees_over_time(
+    out: Target,
+    series: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]],
+    *,
+    dof: int = 6,
+    title: str = "",
+) -> Path | list[Axes]:
+    """NEES / dof of relative pose errors against time, one panel per interval.
+
+    Args:
+        out: output path or one Axes per interval.
+        series: name (e.g. scheme) -> interval ("frame", "1s") -> ((n,) end times in
+            seconds, (n,) NEES, not divided by ``dof``).
+        dof: degrees of freedom; the dashed line is the 95 % chi-square bound / dof and
+            the dotted one 1 (calibrated mean).
+    """
+    from scipy.stats import chi2
+
+    intervals = sorted({i for per in series.values() for i in per})
+    if not intervals:
+        raise ValueError("plot_nees_over_time: no series")
+    t0 = min((float(np.min(t)) for per in series.values() for t, _ in per.values()
+              if len(t)), default=0.0)
+    bound = float(chi2.ppf(0.95, dof)) / dof
+    with _axes_for(out, len(intervals), panel_size=(6.0, 3.5)) as axes:
+        for ax, interval in zip(axes, intervals):
+            for name, per in series.items():
+                if interval in per:
+                    t, v = _series(name, *per[interval])
+                    ax.plot(t - t0, np.maximum(v / dof, 1e-6), linewidth=0.8, label=name)
+            ax.axhline(bound, color="k", linestyle="--", linewidth=0.8,
+                       label="95 % chi-square bound")
+            ax.axhline(1.0, color="k", linestyle=":", linewidth=0.8)
+            ax.set_yscale("log")
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel("NEES / dof")
+            ax.set_title(f"interval: {interval}", fontsize="medium")
+            ax.grid(True, alpha=0.3)
+        axes[0].legend(loc="best", fontsize="small")
+        if title:
+            _title(out, axes, title)
+    return _result(out, axes)

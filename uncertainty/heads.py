@@ -368,6 +368,27 @@ class HeteroHead(nn.Module):
         return GaussianOutput(mean=X0, var=var)
 
 
+class ConfHead(nn.Module):
+    """DUSt3R-style confidence retrained as a head: ``conf = 1 + exp(logit)`` per pixel.
+
+    The confidence baseline with the same inputs, shape and training data as the Trust3R
+    heads (one ``ConvHead`` output channel, the logit; the zero-initialised projection
+    starts every pixel at conf = 2), trained with ``losses.dust3r_conf_loss`` on the frozen
+    backbone points X0. The backbone's own confidence, trained on synthetic frames only
+    with the backbone, stays available (``EmbeddedPredictorConfig.conf_source``).
+    """
+
+    def __init__(self, config: HeadConfig):
+        super().__init__()
+        self.config = config
+        self.head = ConvHead(config, 1)
+
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None) -> Tensor:
+        """features (B, C, h, w), X0 (B, H, W, 3) m [+ fine] -> conf logit (B, H, W)."""
+        _check_points(X0, features)
+        return self.head(features, tuple(X0.shape[1:3]), fine)[:, 0]
+
+
 @dataclass(frozen=True)
 class GatedResidualConfig:
     """Gated residual mean refinement (TRUST3R.md section 4).

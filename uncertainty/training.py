@@ -17,6 +17,8 @@ Two stages, each a plain function with keyword arguments (the CLI only maps flag
    - ``mc_dropout``: ``GaussianResidualHead`` with Dropout2d (T passes at test time).
    - ``ensemble``: K independently seeded ``GaussianResidualHead`` members.
    - ``nig``: XYZ-NIG ``NIGHead``, ``nig_loss``.
+   - ``conf``: ``ConfHead``, the DUSt3R confidence retrained on the heads' data and inputs
+     (``dust3r_conf_loss`` on X0): the confidence baseline of the weighting comparison.
 
 Both loops are resumable (a state file in ``work_dir`` with model, optimiser and step;
 the per-step data randomness is derived from (seed, step), so a resumed run draws the same
@@ -60,6 +62,7 @@ from uncertainty.backbone import (
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
     UPSAMPLE_MODES,
+    ConfHead,
     ConvHead,
     GaussianOutput,
     HeadConfig,
@@ -83,7 +86,10 @@ logger = logging.getLogger(__name__)
 
 #: Head families trained on the frozen backbone features.
 HEAD_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0", "hetero", "mc_dropout", "ensemble",
-                               "nig")
+                               "nig", "conf")
+#: alpha of the DUSt3R confidence loss ``c ||X0 - x|| - alpha log c`` (TRUST3R.md section 1),
+#: for the backbone's confidence and the retrained confidence head alike.
+CONF_ALPHA = 0.2
 #: The Trust3R family: with the gated residual mean, and the ablation trained with m = X0.
 TRUST3R_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0")
 
@@ -446,14 +452,14 @@ class BackboneTrainConfig:
     batch: int = 4
     lr: float = 1e-3
     weight_decay: float = 1e-4
-    alpha: float = 0.2
+    alpha: float = CONF_ALPHA
     seed: int = 0
     val_every: int = 250
     save_every: int = 250
 
 
 @torch.no_grad()
-def evaluate_backbone(model: RGBDBackbone, frames: FrameSet, *, alpha: float = 0.2,
+def evaluate_backbone(model: RGBDBackbone, frames: FrameSet, *, alpha: float = CONF_ALPHA,
                       batch: int = 4) -> dict[str, float]:
     """Validation metrics of the backbone on full frames (no augmentation).
 
@@ -723,6 +729,8 @@ def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
         return Ensemble(head, ensemble_k)
     if kind == "nig":
         return NIGHead(head)
+    if kind == "conf":
+        return ConfHead(head)
     raise UnknownNameError("head kind", kind, HEAD_KINDS)
 
 
@@ -743,6 +751,10 @@ def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor | None
         return terms.total, parts
     if kind == "nig":
         loss = nig_loss(model(features, X0, fine), x_gt, valid, config.nig_loss)
+        return loss, {}
+    if kind == "conf":
+        loss = dust3r_conf_loss(X0, model(features, X0, fine), x_gt, valid,
+                                alpha=CONF_ALPHA)
         return loss, {}
     loss = gaussian_nll_loss(model(features, X0, fine), x_gt, valid)
     return loss, {}

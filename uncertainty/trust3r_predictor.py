@@ -9,12 +9,18 @@ method     Prediction fields                                                    
 ========== ===================================================================== ==========
 trust3r    points = refined mean m, conf, kappa, nu, L (NIW, TRUST3R.md sec. 2)  epi trace
 trust3r_x0 points = X0, conf, kappa, nu, L (NIW head trained without the mean)    epi trace
-backbone   points = X0, conf (DUSt3R confidence)                                 -log c
+backbone   points = X0, conf (the backbone's DUSt3R confidence, synthetic-trained) -log c
+conf       points = X0, conf (DUSt3R confidence head, trained like the heads)    -log c
 hetero     points = X0, conf, var (isotropic, m^2)                               3 var
 mc_dropout points = MC mean, conf, cov (diagonal, T = 16 passes)                 trace cov
 ensemble   points = ensemble mean, conf, cov (diagonal, K = 5 members)           trace cov
 nig        points = gamma, conf, cov (diagonal total variance, XYZ-NIG)          epi trace
 ========== ===================================================================== ==========
+
+Every method but "backbone" fills ``conf`` from the confidence head of its seed (``conf``,
+trained on the same real and synthetic frames with the same inputs as the Trust3R heads),
+so the ``conf`` weighting scheme is a baseline trained like the method it is compared with;
+``conf_source="backbone"`` keeps the backbone's own confidence instead.
 
 Inference is deterministic: eval mode, ``torch.inference_mode``, and MC dropout draws its
 masks from a fixed seed inside ``torch.random.fork_rng`` (the global RNG is untouched).
@@ -44,6 +50,7 @@ from datasets.frame import Frame
 from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, rgb_to_tensor
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import HeadConfig, fine_input, head_config_of, set_mc_dropout
+from uncertainty.losses import CONF_LOGIT_MAX
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import config_from_options
 from uncertainty.torch_dist import nig_decompose, niw_decompose
@@ -54,8 +61,8 @@ MANIFEST_NAME = "manifest.json"
 #: Folder of the shipped checkpoints.
 DEFAULT_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 #: Methods of ``EmbeddedPredictor`` (registry names in ``PREDICTOR_NAMES``).
-METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0", "backbone", "hetero", "mc_dropout",
-                            "ensemble", "nig")
+METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0", "backbone", "conf", "hetero",
+                            "mc_dropout", "ensemble", "nig")
 #: Methods whose output is the NIW evidential distribution.
 NIW_METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0")
 #: Uncertainty readouts of ``MethodOutput.unc`` per method (first: the default ranking).
@@ -63,11 +70,16 @@ READOUTS: dict[str, tuple[str, ...]] = {
     "trust3r": ("epistemic", "total", "aleatoric"),
     "trust3r_x0": ("epistemic", "total", "aleatoric"),
     "backbone": ("neg_log_conf",),
+    "conf": ("neg_log_conf",),
     "hetero": ("total",),
     "mc_dropout": ("total", "epistemic", "aleatoric"),
     "ensemble": ("total", "epistemic", "aleatoric"),
     "nig": ("epistemic", "total", "aleatoric"),
 }
+#: Where a prediction's ``conf`` comes from (``EmbeddedPredictorConfig.conf_source``): the
+#: retrained confidence head (kind "conf", same data and inputs as the Trust3R heads) or the
+#: backbone's own output (trained with the backbone on synthetic frames only).
+CONF_SOURCES: tuple[str, ...] = ("head", "backbone")
 #: Noise floor (m^2) added to moment-matched MC-dropout / ensemble variances for NLL.
 GAUSSIAN_VAR_FLOOR = 1e-6
 
@@ -204,9 +216,18 @@ def _gaussian_mixture(means: list[Tensor], vars_: list[Tensor]) -> tuple[Tensor,
     return mu, unc, var_axes
 
 
+def head_conf(conf_head: nn.Module, backbone_out: BackboneOutput) -> Tensor:
+    """(B, H, W) confidence ``1 + exp(logit)`` of a ``ConfHead`` on a backbone output."""
+    fine = fine_input(head_config_of(conf_head).fine_source, backbone_out.fine,
+                      backbone_out.cues)
+    logit = conf_head(backbone_out.features, backbone_out.points.float(), fine).float()
+    return 1.0 + torch.exp(logit.clamp(max=CONF_LOGIT_MAX))
+
+
 def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None, *,
                gated_residual: bool = True, mc_samples: int = 16, mc_seed: int = 0,
-               niw_variant: str = "paper", readouts: bool = True) -> MethodOutput:
+               niw_variant: str = "paper", readouts: bool = True,
+               conf_head: nn.Module | None = None) -> MethodOutput:
     """Apply a head family to a backbone output (no grad; caller sets eval mode).
 
     Args:
@@ -219,6 +240,8 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
         niw_variant: decomposition variant of the NIW readouts ("paper" or "public_code").
         readouts: trust3r only; False skips the closed-form decomposition (``unc`` empty,
             ``var_axes`` None), which a ``Prediction`` does not need (it carries kappa, nu, L).
+        conf_head: a ``ConfHead`` whose confidence replaces the backbone's in ``conf``
+            (method "conf": ``head`` is that ``ConfHead``).
     """
     if method not in METHODS:
         raise UnknownNameError("embedded method", method, METHODS)
@@ -227,9 +250,13 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
     head_config = head_config_of(head) if head is not None else None
     fine = None if head_config is None else fine_input(head_config.fine_source,
                                                        backbone_out.fine, backbone_out.cues)
-    conf = backbone_out.conf
+    if method == "conf":
+        if head is None:
+            raise UncertaintyError("run_method: method 'conf' needs its ConfHead")
+        conf_head = head
+    conf = backbone_out.conf if conf_head is None else head_conf(conf_head, backbone_out)
     common = {"X0": X0, "depth": backbone_out.depth.float(), "conf": conf}
-    if method == "backbone":
+    if method in ("backbone", "conf"):
         return MethodOutput(points=X0, unc={"neg_log_conf": -torch.log(conf)}, **common)
     if head is None:
         raise UncertaintyError(f"run_method: method {method!r} needs a head")
@@ -285,6 +312,10 @@ class EmbeddedPredictorConfig:
         threads: torch intra-op threads to set at construction (None: leave as is).
         seed: head-training seed of the checkpoint (``checkpoint_name``): several seeds of
             a head family are shipped so comparisons can average over training noise.
+        conf_source: ``CONF_SOURCES``: the ``conf`` of every prediction from the retrained
+            confidence head of the same seed ("head", the default: the baseline trained on
+            the same data as the heads) or from the backbone ("backbone": synthetic only).
+            Method "backbone" always reports the backbone's, method "conf" the head's.
     """
 
     method: str = "trust3r"
@@ -296,8 +327,11 @@ class EmbeddedPredictorConfig:
     max_depth: float = 6.0
     threads: int | None = None
     seed: int = 0
+    conf_source: str = "head"
 
     def __post_init__(self):
+        if self.conf_source not in CONF_SOURCES:
+            raise UnknownNameError("conf_source", self.conf_source, CONF_SOURCES)
         if not isinstance(self.seed, int) or self.seed < 0:
             raise UncertaintyError(f"EmbeddedPredictorConfig.seed: must be an int >= 0, got "
                                    f"{self.seed!r}")
@@ -323,6 +357,11 @@ class EmbeddedPredictor:
         self.backbone = load_backbone(cfg.checkpoint_dir)
         self.head = None if cfg.method == "backbone" else load_head(
             cfg.method, cfg.checkpoint_dir, seed=cfg.seed)[0]
+        self.conf_head = None
+        if cfg.method == "conf":
+            self.conf_head = self.head
+        elif cfg.method != "backbone" and cfg.conf_source == "head":
+            self.conf_head = load_head("conf", cfg.checkpoint_dir, seed=cfg.seed)[0]
         self.stride = self.backbone.config.stride
 
     @torch.inference_mode()
@@ -341,7 +380,9 @@ class EmbeddedPredictor:
             bb = self.backbone(rgb, depth, K)
             out = run_method(self.config.method, bb, self.head,
                              gated_residual=self.config.gated_residual,
-                             mc_samples=self.config.mc_samples, readouts=False)
+                             mc_samples=self.config.mc_samples, readouts=False,
+                             conf_head=None if self.config.method == "conf"
+                             else self.conf_head)
         if ph or pw:
             out = _crop(out, H, W)
         return out
@@ -384,7 +425,7 @@ def to_prediction(out: MethodOutput, b: int, config: EmbeddedPredictorConfig, *,
         fields.update(kappa=np32(out.kappa), nu=np32(out.nu), L=np32(out.L))
     elif method == "hetero":
         fields["var"] = np32(out.var_axes[..., 0])
-    elif method != "backbone":
+    elif method not in ("backbone", "conf"):
         var = np32(out.var_axes)
         cov = np.zeros(var.shape + (3,), np.float32)
         idx = np.arange(3)
@@ -408,6 +449,7 @@ def _factory(method: str):
 
 Trust3RPredictor = _factory("trust3r")
 BackboneConfPredictor = _factory("backbone")
+ConfHeadPredictor = _factory("conf")
 HeteroPredictor = _factory("hetero")
 MCDropoutPredictor = _factory("mc_dropout")
 EnsemblePredictor = _factory("ensemble")
@@ -419,6 +461,7 @@ NIGPredictor = _factory("nig")
 PREDICTOR_NAMES: dict[str, str] = {
     "trust3r": "uncertainty.trust3r_predictor:Trust3RPredictor",
     "backbone_conf": "uncertainty.trust3r_predictor:BackboneConfPredictor",
+    "conf_head": "uncertainty.trust3r_predictor:ConfHeadPredictor",
     "hetero": "uncertainty.trust3r_predictor:HeteroPredictor",
     "mc_dropout": "uncertainty.trust3r_predictor:MCDropoutPredictor",
     "ensemble": "uncertainty.trust3r_predictor:EnsemblePredictor",

@@ -46,7 +46,7 @@ def test_defaults_and_legitimate_unusual_values_construct():
     BackendConfig(loop_robust=None, point_robust=None, isam_extra_iterations=0,
                   lm_relative_error_tol=0.0)
     LoopConfig(enabled=False, min_gap=2, max_dist=1.0, min_matches=0)
-    PipelineConfig(prefetch=0, stamp="rgb", marginals=True)
+    PipelineConfig(prefetch=0, stamp="rgb", covariances=True)
     for kinds in (HOLE_FILL_MODES, ROBUST_KERNELS, SPARSE_MODES):
         assert isinstance(kinds, tuple)
 
@@ -135,7 +135,7 @@ def test_loop_config_rejects(field, value):
     ("loops", None), ("lost_sigma_rot", 0.0), ("lost_sigma_rot", NAN),
     ("lost_sigma_trans", -0.05), ("lost_sigma_trans", INF), ("track_memory", "no"),
     ("stamp", "exposure"), ("stamp", None), ("prefetch", -1), ("prefetch", 2.0),
-    ("prefetch", True), ("marginals", None),
+    ("prefetch", True), ("covariances", None),
 ])
 def test_pipeline_config_rejects(field, value):
     _raises(PipelineConfig, field, value)

@@ -140,7 +140,7 @@ def test_between_summary_backend_option(synthetic_small):
 
 def test_keyframe_marginal_covariances(synthetic_small):
     seq = TumSequence(synthetic_small, max_frames=20)
-    res = run_slam(seq, make_predictor("sensor"), PipelineConfig(marginals=True))
+    res = run_slam(seq, make_predictor("sensor"), PipelineConfig(covariances=True))
     covs = res.keyframe_covariances
     assert set(covs) == set(res.keyframe_poses) and len(covs) >= 2
     for cov in covs.values():

@@ -195,3 +195,27 @@ def test_real_tum_frames_satisfy_niw_constraints(rpy_dir):
         z = p.points[..., 2]
         has = frame.depth > 0
         assert np.median(np.abs(z - frame.depth)[has]) < 0.05
+
+
+def test_conf_comes_from_the_retrained_confidence_head_of_the_same_seed(synthetic_frame):
+    """The conf scheme's baseline is trained like the heads: every method's prediction
+    carries the conf head's confidence of its seed; conf_source="backbone" keeps the
+    backbone's own (synthetic-trained) one, and method "backbone" always reports that."""
+    trust3r = make_predictor("trust3r").predict(synthetic_frame)
+    head = make_predictor("trust3r", method="conf").predict(synthetic_frame)
+    backbone = make_predictor("trust3r", method="backbone").predict(synthetic_frame)
+    kept = make_predictor("trust3r", conf_source="backbone").predict(synthetic_frame)
+    assert head.source == "embedded_conf"
+    np.testing.assert_array_equal(trust3r.conf, head.conf)
+    np.testing.assert_array_equal(kept.conf, backbone.conf)
+    np.testing.assert_array_equal(kept.points, trust3r.points)  # only conf changes
+    assert not np.allclose(head.conf, backbone.conf)
+    assert (head.conf >= 1).all() and np.isfinite(head.conf).all()
+    np.testing.assert_array_equal(head.points, backbone.points)  # conf scores X0
+    seed1 = make_predictor("trust3r", seed=1).predict(synthetic_frame)
+    assert not np.array_equal(seed1.conf, trust3r.conf)
+
+
+def test_unknown_conf_source_is_rejected():
+    with pytest.raises(Exception, match="unknown conf_source 'sensor'"):
+        EmbeddedPredictor(method="trust3r", conf_source="sensor")
