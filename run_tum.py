@@ -3,10 +3,12 @@
 
     python run_tum.py SEQUENCE [--predictor NAME] [--schemes a,b,...] [--out DIR]
                       [--first-frame N] [--max-frames N] [--stride K] [--config FILE]
+                      [--map [--map-voxel M] [--map-max-std M]]
 
 With no SEQUENCE, a synthetic TUM-style sequence is generated (or reused from the cache)
-and the full comparison runs on it. Writes DIR/<scheme>/trajectory.txt, DIR/results.json,
-DIR/results.md and plots; prints the comparison table.
+and the full comparison runs on it. Writes DIR/<scheme>/trajectory.txt and covariances.txt
+(every frame's 6x6 pose covariance), DIR/results.json, DIR/results.md and plots; prints the
+comparison table. ``--map`` also fuses each scheme's keyframes into DIR/<scheme>/map.ply.
 
 Every option and the output folder are checked before any work: a bad one is one line
 ``error: ...`` and exit code 1. DIR is locked (``DIR/.lock``) for the run's life, so a
@@ -61,6 +63,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--synthetic-frames", type=int, default=DEFAULT_SYNTHETIC["frames"],
                    help="frames of the generated default sequence")
     p.add_argument("--cache", default=str(DEFAULT_CACHE), help="cache folder of the default")
+    p.add_argument("--map", action="store_true",
+                   help="fuse each scheme's keyframe pointmaps into DIR/<scheme>/map.ply "
+                        "weighted by the scheme's per-point information, and score it "
+                        "against the sensor depth fused with the ground-truth poses")
+    p.add_argument("--map-voxel", type=float, default=0.02,
+                   help="voxel size of the map, metres (%(default)s)")
+    p.add_argument("--map-max-std", type=float, default=None,
+                   help="drop map points whose posterior std exceeds this, metres "
+                        "(default: keep all)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p.parse_args(argv)
@@ -118,6 +129,19 @@ def check_options(args) -> tuple[tuple[int, int], list[str] | None]:
         raise SlamError(f"--first-frame must be >= 0, got {args.first_frame}")
     if args.sequence is None and args.synthetic_frames < 1:
         raise SlamError(f"--synthetic-frames must be >= 1, got {args.synthetic_frames}")
+    map_options = {"--map-voxel": args.map_voxel != 0.02, "--map-max-std":
+                   args.map_max_std is not None}
+    for name, given in map_options.items():
+        if given and not args.map:
+            raise SlamError(f"{name} needs --map")
+    if args.map:
+        from slam.errors import ConfigError
+        from slam.mapping import MapConfig
+
+        try:
+            MapConfig(voxel_size=args.map_voxel, max_std=args.map_max_std)
+        except ConfigError as exc:
+            raise SlamError(f"--map-voxel / --map-max-std: {exc}") from None
     return _resolution(args.resolution), _schemes(args.schemes)
 
 
@@ -370,9 +394,14 @@ def _run(args, progress: Progress) -> int:
         log.info("%s: %d frames at %s, predictor %s, schemes %s -> %s", sequence.name,
                  len(sequence), args.resolution, args.predictor, ",".join(schemes), out)
 
+        map_config = None
+        if args.map:
+            from slam.mapping import MapConfig
+
+            map_config = MapConfig(voxel_size=args.map_voxel, max_std=args.map_max_std)
         results = run_comparison(sequence, predictor, schemes, out, config=config,
                                  progress_factory=progress.factory,
-                                 sequence_name=sequence.name)
+                                 sequence_name=sequence.name, map_config=map_config)
         print((out / "results.md").read_text())
         print(f"written: {out}/<scheme>/trajectory.txt, {out}/results.json, {out}/results.md"
               + (", plots" if any("ate_rmse" in r for r in results.values()) else ""))

@@ -1,22 +1,37 @@
 #!/usr/bin/env python
-"""Fit the dense-information calibration ``backend.info_scale`` on TRAINING data.
+"""Fit the calibration of the dense information (two scalars) on TRAINING data.
 
     python benchmarks/calibrate_covariance.py --out benchmarks/tuning \
         [--sequences SPEC ...] [--predictor trust3r] [--scheme SCHEME]
 
 Dense per-point terms are correlated, so their summed Gauss-Newton information is
-over-confident by an unknown factor; ``info_scale`` deflates every dense edge and every
-frame's tracking information by one scalar. Its value decides what the pose covariances
-mean (``slam.covariance``): this script chooses it so that they are calibrated.
+over-confident by an unknown factor. Two blocks are deflated, each by one scalar:
+``backend.info_scale`` (every dense edge of the keyframe graph) and
+``PipelineConfig.frame_info_scale`` (a non-keyframe's own tracking information in its
+covariance). Their values decide what the pose covariances mean (``slam.covariance``).
 
-Method. Run the default scheme (or ``--scheme``) at the current ``info_scale`` s0 on each
-training sequence and compute the NEES of relative pose errors over consecutive frames and
-1 s intervals (joint marginals, ``slam.covariance``). To first order every covariance is
-proportional to 1 / info_scale, so the NEES is proportional to it; the fitted value puts the
-95th percentile of the NEES at the chi-square(6) 95 % bound (12.59), per (sequence,
-interval), and takes the geometric mean over them:
+Method. Run the default scheme (or ``--scheme``) with both scales at s0 on each training
+sequence and compute the NEES of relative pose errors over 1 s intervals and consecutive
+frames (joint marginals, ``slam.covariance``). To first order a covariance is proportional
+to 1 / scale, so the NEES is proportional to it. Over 1 s the relative covariance is mostly
+the keyframes' joint marginal (intervals span keyframes): it fits ``info_scale``.
+Consecutive frames mostly share a keyframe, which then cancels: their NEES is the two
+tracking terms' and fits ``frame_info_scale``. Each value puts the 95th percentile of the
+NEES pooled over all training sequences' intervals at the chi-square(6) 95 % bound (12.59):
 
-    s* = geomean_{seq, interval}( s0 * 12.59 / q95(NEES) ).
+    s* = s0 * 12.59 / q95(NEES of every training interval).
+
+Pooled, not averaged per sequence: 95 % of all training intervals end up inside the bound.
+The synthetic sequence's NEES is 10-30x smaller than the real ones' (the predictor is far
+more accurate there than its covariance says), so a per-sequence geometric mean lands
+between the domains and is over-confident on real data; pooled, the real intervals'
+tail decides, which is what the real test sequences need. The per-sequence values are
+reported too.
+
+Why two blocks: with one scalar, consecutive frames came out 4-10x more conservative than
+1 s intervals on the 7-Scenes training range (the errors of frames tracked against the same
+keyframe are strongly positively correlated, which the independent-sum model of
+``slam.covariance`` does not represent, so their relative covariance is over-estimated).
 
 The 95th percentile, not the mean, because the target is coverage (85-99 % of intervals
 inside the bound) and a mean is dominated by a few ground-truth glitches. Then every
@@ -58,11 +73,19 @@ def _run(seq, predictor, config):
     return reports, float(ate), res
 
 
+def _configured(base, scheme: str, info_scale: float, frame_info_scale: float):
+    from slam.pipeline import with_scheme
+
+    return with_scheme(dataclasses.replace(
+        base, backend=dataclasses.replace(base.backend, info_scale=info_scale),
+        frame_info_scale=frame_info_scale), scheme)
+
+
 def main(argv=None) -> int:
     from scipy.stats import chi2
 
     from slam.experiment import CachedPredictor
-    from slam.pipeline import PipelineConfig, with_scheme
+    from slam.pipeline import PipelineConfig
     from uncertainty import weights
     from uncertainty.predictors import make_predictor
 
@@ -81,59 +104,69 @@ def main(argv=None) -> int:
     s0 = args.info_scale or base.backend.info_scale
     bound = float(chi2.ppf(0.95, DOF))
     predictor = make_predictor(args.predictor)
-    rows, fits, seqs = [], [], {}
+    rows, fits, seqs = [], {}, {}
     t_start = time.perf_counter()
     for spec in args.sequences:
         seq, name = open_spec(spec, Path(args.cache))
         cached = CachedPredictor(predictor, len(seq))
         seqs[name] = (seq, cached)
         scheme = args.scheme or weights.default_scheme(cached.predict(seq[0]))
-        config = with_scheme(dataclasses.replace(
-            base, backend=dataclasses.replace(base.backend, info_scale=s0)), scheme)
+        config = _configured(base, scheme, s0, s0)
         reports, ate, _ = _run(seq, cached, config)
         for interval, rep in reports.items():
             q95 = float(np.percentile(rep.nees, 95)) if rep.nees.size else float("nan")
             fit = s0 * bound / q95 if q95 > 0 else float("nan")
-            fits.append(fit)
+            fits.setdefault(interval, []).append(rep.nees)
             rows.append({"sequence": name, "scheme": scheme, "interval": interval,
                          "info_scale": s0, "ate_rmse": ate, "q95_nees": q95,
                          "fitted_info_scale": fit, **rep.summary()})
             print(f"{name} {interval}: s0={s0:g} NEES/dof mean {rows[-1]['nees_mean']:.3f} "
                   f"inside95 {rows[-1]['nees_inside_95']:.2f} -> s* {fit:.4g}", flush=True)
-    good = [f for f in fits if np.isfinite(f) and f > 0]
-    if not good:
-        print("error: no finite NEES on the training sequences", file=sys.stderr)
-        return 1
-    s_fit = float(np.exp(np.mean(np.log(good))))
-    print(f"fitted info_scale {s_fit:.4g} (geometric mean of {len(good)})", flush=True)
+    fitted = {}
+    for interval in ("1s", "frame"):
+        pooled = np.concatenate(fits.get(interval, [np.zeros(0)]))
+        pooled = pooled[np.isfinite(pooled)]
+        if pooled.size == 0:
+            print(f"error: no finite NEES over {interval} intervals on the training sequences",
+                  file=sys.stderr)
+            return 1
+        fitted[interval] = float(s0 * bound / np.percentile(pooled, 95))
+    s_fit, s_frame = fitted["1s"], fitted["frame"]
+    print(f"fitted info_scale {s_fit:.4g}, frame_info_scale {s_frame:.4g}", flush=True)
     check = []
     for name, (seq, cached) in seqs.items():
         scheme = args.scheme or weights.default_scheme(cached.predict(seq[0]))
-        config = with_scheme(dataclasses.replace(
-            base, backend=dataclasses.replace(base.backend, info_scale=s_fit)), scheme)
+        config = _configured(base, scheme, s_fit, s_frame)
         reports, ate, _ = _run(seq, cached, config)
         for interval, rep in reports.items():
             check.append({"sequence": name, "scheme": scheme, "interval": interval,
-                          "info_scale": s_fit, "ate_rmse": ate, **rep.summary()})
+                          "info_scale": s_fit, "frame_info_scale": s_frame, "ate_rmse": ate,
+                          **rep.summary()})
     result = {"command": "python benchmarks/calibrate_covariance.py "
                          + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])),
               "predictor": args.predictor, "s0": s0, "bound_95": bound,
-              "fitted_info_scale": s_fit, "fit_rows": rows, "check_rows": check,
+              "fitted_info_scale": s_fit, "fitted_frame_info_scale": s_frame,
+              "fit_rows": rows, "check_rows": check,
               "seconds": time.perf_counter() - t_start}
     (out / "covariance_calibration.json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [
         "# Calibration of the dense information (`backend.info_scale`), training data only",
         "", f"Command: `{result['command']}` ({result['seconds'] / 60:.0f} min on 2 cores).",
         "", f"Predictor `{args.predictor}`, its default scheme; fitted "
-        f"**info_scale = {s_fit:.4g}** from s0 = {s0:g}: per (sequence, interval) the value "
-        "that puts the NEES's 95th percentile at the chi-square(6) 95 % bound, geometric "
-        "mean over them (method in the script's docstring).", "",
-        "| sequence | interval | info_scale | ATE (m) | NEES/dof mean | median | inside 95 % "
-        "| intervals |", "|---|---|---|---|---|---|---|---|"]
+        f"**info_scale = {s_fit:.4g}** (from the 1 s intervals) and **frame_info_scale = "
+        f"{s_frame:.4g}** (from consecutive frames), both from s0 = {s0:g}: the value that "
+        "puts the 95th percentile of the NEES of every training interval (pooled over the "
+        "sequences) at the chi-square(6) 95 % bound (method, and why pooled, in the "
+        "script's docstring). First the runs at s0 (last column: the value each sequence "
+        "alone would give), then the check at the fitted values.", "",
+        "| sequence | interval | info_scale | frame_info_scale | ATE (m) | NEES/dof mean | "
+        "median | inside 95 % | intervals | alone |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows + check:
+        alone = f"{r['fitted_info_scale']:.4g}" if "fitted_info_scale" in r else ""
         lines.append(f"| {r['sequence']} | {r['interval']} | {r['info_scale']:.4g} | "
+                     f"{r.get('frame_info_scale', r['info_scale']):.4g} | "
                      f"{r['ate_rmse']:.4f} | {r['nees_mean']:.3f} | {r['nees_median']:.3f} | "
-                     f"{r['nees_inside_95']:.3f} | {r['nees_intervals']} |")
+                     f"{r['nees_inside_95']:.3f} | {r['nees_intervals']} | {alone} |")
     (out / "covariance_calibration.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -22,6 +22,7 @@ excludes the time spent in the real predictor, so it compares across schemes.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -143,7 +144,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                    config: PipelineConfig | None = None,
                    progress_factory: Callable[[str, int], Callable] | None = None,
                    sequence_name: str = "", cache_frames: int = DEFAULT_CACHE_FRAMES,
-                   metadata: Mapping | None = None) -> dict[str, dict]:
+                   metadata: Mapping | None = None,
+                   map_config=None) -> dict[str, dict]:
     """Run every scheme in ``schemes`` on ``sequence`` and write the comparison to ``out_dir``.
 
     Args:
@@ -159,6 +161,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
             by the schemes' runs (see ``CachedPredictor``); 0 predicts in every run.
         metadata: extra JSON-safe entries for results.json's header (e.g. the task that
             made it, so a resumable driver can recognise its own results).
+        map_config: a ``slam.mapping.MapConfig`` to fuse each scheme's keyframes into
+            ``DIR/<scheme>/map.ply`` (+ ``map.png``) with its own weights and score it
+            against the sensor-depth reference (``map_*`` metrics); with ground truth also
+            the fusion comparison on the default scheme's poses (``map_fusion`` in
+            results.json, ``map_risk_coverage.png``). None: no map.
     Returns:
         scheme -> metrics dict (the content of results.json's "schemes").
     """
@@ -176,6 +183,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     gt = sequence.groundtruth if getattr(sequence, "has_groundtruth", False) else None
     results: dict[str, dict] = {}
     runs: dict[str, SchemeRun] = {}
+    reference = fusion_run = None  # the map's reference points; the run fused three ways
     header = {"sequence": sequence_name or str(getattr(sequence, "path", "")),
               "frames": len(sequence), "predictor": getattr(predictor, "name", ""),
               "tracking_resolution": list(sequence.camera.width_height)
@@ -212,6 +220,14 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
             nees = _nees(res, gt, metrics)
             if nees:
                 metrics["_nees"] = nees
+        if map_config is not None:
+            reference = _map_scheme(out_dir, scheme, res, config, map_config, metrics,
+                                    sequence, gt, reference, tm)
+            if "map_accuracy" in metrics and (scheme == header["default_scheme"]
+                                              or fusion_run is None):
+                fusion_run = (scheme, res, metrics.pop("_map_alignment"))
+            metrics.pop("_map_alignment", None)
+            res = dataclasses.replace(res, keyframe_data=None)  # ~5 MB per keyframe
         nees_series = metrics.pop("_nees", None)
         private = {"_tm": tm} if tm is not None else {}
         if nees_series:
@@ -220,6 +236,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         results[scheme] = metrics
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
         log.info("%s: %s", scheme, {k: metrics.get(k) for k in TABLE_COLUMNS})
+    if map_config is not None and reference is not None and fusion_run is not None:
+        header["map_fusion"] = _map_fusion(out_dir, *fusion_run, config, map_config,
+                                           reference, first)
+        write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
+    fusion_run = None
     log.info("predictor ran on %d frames (%.1f s); %d predictions reused", predictor.calls,
              predictor.predict_seconds, predictor.hits)
     tracking_fps = evaluation.Column("tracking_fps", "tracking speed (frames/s)", ".1f", "higher")
@@ -285,6 +306,96 @@ def _evaluate_scheme(evaluation, scheme: str, res: RunResult, gt, metrics: dict)
         return None
     metrics.update(scalars)
     return tm
+
+
+def _scheme_options(config: PipelineConfig, scheme: str) -> dict:
+    return dict(with_scheme(config, scheme).frontend.scheme_options)
+
+
+def _aligned(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
+    S = np.asarray(alignment, dtype=np.float64)
+    return points @ S[:3, :3].T + S[:3, 3]
+
+
+def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConfig,
+                map_config, metrics: dict, sequence, gt, reference, tm):
+    """Fuse, write and score one scheme's map into ``metrics``; returns the reference
+    points (built on first use; None without ground truth). The map is scored in the
+    ground-truth frame after ``slam.map_fusion.pose_alignment`` of the trajectory, so its
+    accuracy includes the pose errors it was fused with."""
+    from slam import mapping
+    from slam.map_fusion import fuse_keyframes, pose_alignment, reference_map
+
+    try:
+        build = fuse_keyframes(res.keyframe_data or {}, res.keyframe_poses, scheme,
+                               map_config, options=_scheme_options(config, scheme))
+    except SlamError as exc:
+        log.warning("%s: no map (%s)", scheme, exc)
+        metrics["map_error"] = str(exc)
+        return reference
+    mapping.write_ply(out_dir / scheme / "map.ply", build.points)
+    mapping.render_png(out_dir / scheme / "map.png", build.points,
+                       title=f"{scheme}: fused map, posterior std")
+    metrics.update(map_points=len(build.points), map_keyframes=build.keyframes,
+                   map_observations=build.observations, map_seconds=build.seconds,
+                   map_time_fraction=build.seconds / res.seconds if res.seconds > 0 else None,
+                   map_mb=build.nbytes / 2**20)
+    if gt is not None and tm is not None and len(build.points):
+        try:
+            S = pose_alignment(res.timestamps, res.T_w_c, gt[0], gt[1])
+            if reference is None:
+                reference = reference_map(sequence, gt[0], gt[1], map_config).points
+        except SlamError as exc:
+            log.warning("%s: map not scored (%s)", scheme, exc)
+            metrics["map_error"] = str(exc)
+            return reference
+        metrics.update(mapping.map_metrics(_aligned(build.points.points, S), reference))
+        metrics["_map_alignment"] = S
+    return reference
+
+
+#: Weightings of the map-fusion comparison (on one run's poses), where the prediction has
+#: their fields; the default scheme's weighting is added.
+MAP_FUSION_WEIGHTINGS = ("uniform", "conf")
+
+
+def _map_fusion(out_dir: Path, run_scheme: str, run: RunResult, alignment: np.ndarray,
+                config: PipelineConfig, map_config, reference: np.ndarray,
+                prediction) -> dict:
+    """Uniform, confidence and the default scheme's weighting fused on the same poses
+    (``run``'s keyframes): map metrics and risk-coverage of filtering by each map's
+    posterior variance, at equal kept fractions."""
+    from slam import mapping, plotting
+    from slam.map_fusion import fuse_keyframes
+
+    ok = set(compatible_schemes(prediction))
+    default = uweights.default_scheme(prediction)
+    names = [w for w in (*MAP_FUSION_WEIGHTINGS, default) if w in ok]
+    names = list(dict.fromkeys(names))
+    out: dict = {"poses": run_scheme, "weightings": {}, "risk_coverage": {}}
+    curves = {}
+    for name in names:
+        try:
+            build = fuse_keyframes(run.keyframe_data or {}, run.keyframe_poses, name,
+                                   map_config, options=_scheme_options(config, name))
+        except SlamError as exc:
+            out["weightings"][name] = {"map_error": str(exc)}
+            continue
+        pts = build.points
+        if not len(pts):
+            continue
+        xyz = _aligned(pts.points, alignment)
+        out["weightings"][name] = {"map_points": len(pts),
+                                   **mapping.map_metrics(xyz, reference)}
+        rc = mapping.map_risk_coverage(xyz, pts.variance, reference)
+        out["risk_coverage"][name] = rc
+        curves[name] = (np.asarray(rc["fractions"]), np.asarray(rc["accuracy"]))
+    if curves:
+        plotting.plot_curves(out_dir / "map_risk_coverage.png", curves,
+                             xlabel="fraction of map points kept (lowest posterior variance)",
+                             ylabel="accuracy of kept points (m)",
+                             title="map filtering by posterior variance, same poses")
+    return out
 
 
 def _nees(res: RunResult, gt, metrics: dict) -> dict:

@@ -106,6 +106,11 @@ class PipelineConfig:
     # marginals, finally from the batch solution's; plus the relative-pose covariances of
     # consecutive frames and of 1 s intervals (joint marginals) for the NEES evaluation.
     covariances: bool = True
+    # Deflation of a non-keyframe's own tracking information in its covariance (None: the
+    # backend's info_scale). A separate block because consecutive frames tracked against
+    # one keyframe have strongly correlated errors that the independent-sum model cannot
+    # see; both scales are fitted on training data (benchmarks/calibrate_covariance.py).
+    frame_info_scale: float | None = None
 
     def __post_init__(self) -> None:
         check_type(self, "frontend", FrontendConfig)
@@ -117,6 +122,8 @@ class PipelineConfig:
         check_choice(self, "stamp", STAMP_CLOCKS)
         check_int(self, "prefetch", ge=0)
         check_bool(self, "covariances")
+        if self.frame_info_scale is not None:
+            check_real(self, "frame_info_scale", gt=0)
 
 
 @dataclass(frozen=True)
@@ -149,6 +156,10 @@ class RunResult:
         relative_covariances: interval name ("frame", "1s") -> predicted covariances of the
             relative poses over that interval (``slam.covariance.RelativeCovariance``), if
             requested, else None.
+        keyframe_data: kf_id -> ``slam.frontend.Keyframe`` (its prepared prediction: what a
+            map is fused from, ``slam.map_fusion``). About 5 MB each at 320x240: a caller
+            that keeps many results should drop it (``dataclasses.replace(r,
+            keyframe_data=None)``).
     """
 
     timestamps: np.ndarray
@@ -163,6 +174,7 @@ class RunResult:
     keyframe_covariances: dict[int, np.ndarray] | None = None
     covariances: np.ndarray | None = None
     relative_covariances: dict[str, list] | None = None
+    keyframe_data: dict | None = None
 
     @property
     def fps(self) -> float:
@@ -423,7 +435,8 @@ class Session:
         if new_keyframe:
             return np.zeros((6, 6))
         if result is not None and result.ok:
-            return covariance_from_information(result.info, c.backend.info_scale)
+            scale = c.backend.info_scale if c.frame_info_scale is None else c.frame_info_scale
+            return covariance_from_information(result.info, scale)
         return np.diag([c.lost_sigma_rot**2] * 3 + [c.lost_sigma_trans**2] * 3)
 
     def _current_covariance(self, kf_id: int, T_kf_c: np.ndarray, P_t: np.ndarray
@@ -511,7 +524,7 @@ class Session:
                          frame_seconds=np.asarray(self._frame_seconds),
                          events=tuple(self._events), peak_memory_mb=peak,
                          keyframe_covariances=kf_covs, covariances=frame_covs,
-                         relative_covariances=relative)
+                         relative_covariances=relative, keyframe_data=dict(self._keyframes))
 
     def _final_covariances(self, T_w_c: np.ndarray):
         """Keyframe marginals, every frame's covariance and the relative covariances of the
