@@ -84,6 +84,7 @@ def _configured(base, scheme: str, info_scale: float, frame_info_scale: float):
 def main(argv=None) -> int:
     from scipy.stats import chi2
 
+    from slam.covariance import fit_information_scale
     from slam.experiment import CachedPredictor
     from slam.pipeline import PipelineConfig
     from uncertainty import weights
@@ -130,7 +131,7 @@ def main(argv=None) -> int:
             print(f"error: no finite NEES over {interval} intervals on the training sequences",
                   file=sys.stderr)
             return 1
-        fitted[interval] = float(s0 * bound / np.percentile(pooled, 95))
+        fitted[interval] = fit_information_scale(pooled, s0)
     s_fit, s_frame = fitted["1s"], fitted["frame"]
     print(f"fitted info_scale {s_fit:.4g}, frame_info_scale {s_frame:.4g}", flush=True)
     check = []

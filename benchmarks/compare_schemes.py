@@ -54,6 +54,9 @@ from slam.errors import SlamError  # noqa: E402
 log = logging.getLogger("compare_schemes")
 
 METRICS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse")  # compared per run; lower is better
+#: Pose-covariance calibration (``slam.covariance``), reported per sequence, not as ratios:
+#: 1 (NEES/dof) and 0.95 (inside the bound) are calibrated, lower is not better.
+CALIBRATION = ("nees_mean", "nees_inside_95", "nees_frame_mean", "nees_frame_inside_95")
 NO_SEED = "none"  # seed label of a predictor without seeds
 _RANGE = re.compile(r"^(\d*):(\d*)$")
 
@@ -238,10 +241,10 @@ def task_done(task: Task, schemes, meta: dict) -> bool:
 
 def collect(tasks: list[Task], schemes) -> dict[str, dict[str, dict]]:
     """metric -> scheme -> run id -> value, read from every task's results.json."""
-    values = {m: {s: {} for s in schemes} for m in METRICS}
+    values = {m: {s: {} for s in schemes} for m in METRICS + CALIBRATION}
     for task in tasks:
         done = json.loads((task.out / "results.json").read_text())["schemes"]
-        for m in METRICS:
+        for m in METRICS + CALIBRATION:
             for s in schemes:
                 values[m][s][task.run_id] = done.get(s, {}).get(m)
     return values
@@ -256,7 +259,7 @@ def aggregate(values: dict[str, dict[str, dict]], *, reference: str, n_boot: int
     per_sequence = {}
     for seq in sequences:
         per_sequence[seq] = {}
-        for m in METRICS:
+        for m in METRICS + CALIBRATION:
             stats = mean_std({s: {rid[1]: v for rid, v in runs.items() if rid[0] == seq}
                               for s, runs in values[m].items()})
             for s, ms in stats.items():
@@ -312,14 +315,18 @@ def report_markdown(report: dict) -> str:
         ate = report["ratios"][METRICS[0]][s]
         lines.append(f"| {s} | " + " | ".join(cells)
                      + f" | {_fmt(ate['geometric_mean'], '.3f')} | {ate['n']} |")
-    lines += ["", "## Per sequence (mean ± std over seeds)", ""]
+    shown = METRICS + tuple(m for m in CALIBRATION if any(
+        m in per.get(s, {}) for per in report["per_sequence"].values() for s in per))
+    lines += ["", "## Per sequence (mean ± std over seeds)", "",
+              "NEES/dof and the fraction inside the 95 % chi-square bound measure the pose "
+              "covariances (`slam.covariance`): 1 and 0.95 are calibrated.", ""]
     for seq, per in report["per_sequence"].items():
-        lines += [f"### {seq}", "", "| scheme | " + " | ".join(COLUMNS[m].header for m in METRICS)
-                  + " | runs |", "|---|" + "---:|" * (len(METRICS) + 1)]
+        lines += [f"### {seq}", "", "| scheme | " + " | ".join(COLUMNS[m].header for m in shown)
+                  + " | runs |", "|---|" + "---:|" * (len(shown) + 1)]
         for s in report["schemes"]:
             cells = []
-            for m in METRICS:
-                ms = per[s][m]
+            for m in shown:
+                ms = per[s].get(m, {"mean": None, "std": None})
                 cell = _fmt(ms["mean"], COLUMNS[m].fmt)
                 if ms["std"] is not None:
                     cell += f" ± {ms['std']:{COLUMNS[m].fmt}}"

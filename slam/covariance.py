@@ -48,7 +48,8 @@ from slam.errors import SlamError
 
 __all__ = [
     "COVARIANCE_HEADER", "CovarianceWriter", "NEESReport", "RelativeCovariance",
-    "adjoint", "compose_frame_covariance", "covariance_from_information", "nees",
+    "adjoint", "compose_frame_covariance", "covariance_from_information",
+    "fit_information_scale", "interval_pairs", "nees",
     "nees_report", "read_covariances", "relative_covariance", "relative_error",
     "upper_triangle", "from_upper_triangle", "write_covariances",
 ]
@@ -225,6 +226,20 @@ def interval_pairs(stamps: np.ndarray, interval: float | None) -> list[tuple[int
     b = np.searchsorted(t, t + interval - 1e-9, side="left")
     return [(a, int(j)) for a, j in enumerate(b)
             if j < t.size and t[j] - t[a] <= 1.1 * interval]
+
+
+def fit_information_scale(nees_values: np.ndarray, scale: float, *,
+                          quantile: float = 0.95) -> float:
+    """The information scale that calibrates NEES values measured at ``scale``.
+
+    A covariance is proportional to 1 / scale, so a NEES is proportional to scale: the
+    result puts the ``quantile`` of ``nees_values`` (finite ones) at the chi-square(6)
+    ``quantile`` (``benchmarks/calibrate_covariance.py`` uses it per block)."""
+    v = np.asarray(nees_values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0 or not np.percentile(v, 100 * quantile) > 0:
+        raise SlamError("fit_information_scale: no positive finite NEES value")
+    return float(scale * chi2.ppf(quantile, DOF) / np.percentile(v, 100 * quantile))
 
 
 # --------------------------------------------------------------------------- files

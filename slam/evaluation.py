@@ -700,6 +700,7 @@ COLUMNS: dict[str, Column] = {
         Column("nees_median", "NEES/dof 1 s (median)", ".2f", None),
         Column("nees_inside_95", "inside 95 % bound (1 s)", ".2f", None),
         Column("nees_frame_mean", "NEES/dof per frame (mean)", ".2f", None),
+        Column("nees_frame_inside_95", "inside 95 % bound (per frame)", ".2f", None),
         # Run statistics that the experiment runner reports next to the metrics.
         Column("fps", "speed (frames/s)", ".1f", "higher"),
         Column("keyframes", "keyframes", "d", None),

@@ -91,8 +91,11 @@ class PipelineConfig:
     # already folded into each correspondence's sqrt_info, and re-robustifying them lets an
     # odometry edge give way under loop-closure tension (end-point drift 0.34 m instead of
     # 0.03 m in tests/slam/test_pipeline.py's there-and-back sequence).
+    # info_scale 0.034 and frame_info_scale 0.15 were fitted on the training data so that the
+    # pose covariances are calibrated (benchmarks/calibrate_covariance.py, results in
+    # benchmarks/tuning/covariance_calibration.md; the hand-set value was 0.01).
     backend: BackendConfig = field(default_factory=lambda: BackendConfig(
-        info_scale=0.01, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
+        info_scale=0.034, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
     loops: LoopConfig = field(default_factory=LoopConfig)
     lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
     lost_sigma_trans: float = 0.05  # metres
@@ -110,7 +113,7 @@ class PipelineConfig:
     # backend's info_scale). A separate block because consecutive frames tracked against
     # one keyframe have strongly correlated errors that the independent-sum model cannot
     # see; both scales are fitted on training data (benchmarks/calibrate_covariance.py).
-    frame_info_scale: float | None = None
+    frame_info_scale: float | None = 0.15
 
     def __post_init__(self) -> None:
         check_type(self, "frontend", FrontendConfig)

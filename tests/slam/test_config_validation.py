@@ -35,7 +35,7 @@ def test_config_error_is_one_class_and_a_slam_error():
 
 def test_defaults_and_legitimate_unusual_values_construct():
     PipelineConfig(), FrontendConfig(), BackendConfig(), LoopConfig()
-    assert PipelineConfig().backend.info_scale == 0.01  # defaults untouched
+    assert PipelineConfig().backend.info_scale == 0.034  # defaults untouched
     FrontendConfig(scheme="uniform", tangent_sigma=0.0, info_sigma_ref=0.0, min_inliers=50,
                    sparse="off", robust="none", levels=(TrackingLevel(16, 0.2, 4),))
     FrontendConfig(tangent_sigma=1, min_inlier_fraction=1, kf_min_overlap=0.0)  # ints ok

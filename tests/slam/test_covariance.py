@@ -182,3 +182,44 @@ def test_no_covariance_file_or_cost_when_off(tmp_path, synthetic_small):
                    covariance_path=tmp_path / "c.txt")
     assert res.covariances is None and res.relative_covariances is None
     assert not (tmp_path / "c.txt").exists()
+
+
+def _nees_of_run(folder, info_scale, frame_info_scale):
+    import dataclasses
+
+    from datasets.tum import TumSequence
+    from slam.covariance import nees_report
+    from slam.pipeline import PipelineConfig, run_slam
+    from uncertainty.predictors import make_predictor
+
+    seq = TumSequence(folder)
+    base = PipelineConfig()
+    cfg = dataclasses.replace(
+        base, backend=dataclasses.replace(base.backend, info_scale=info_scale),
+        frame_info_scale=frame_info_scale)
+    res = run_slam(seq, make_predictor("sensor"), cfg)
+    return {k: nees_report(p, *seq.groundtruth, k) for k, p in res.relative_covariances.items()}
+
+
+@pytest.mark.slow
+def test_calibration_fitted_on_one_synthetic_sequence_holds_on_another(synthetic_small,
+                                                                       tmp_path):
+    """The sensor predictor on synthetic depth has a known noise model. Undeflated, the
+    summed per-point information is over-confident by orders of magnitude (correlated
+    terms); one scale per block fitted on one sequence calibrates another one."""
+    from datasets.synthetic import SyntheticConfig, generate_sequence
+    from slam.covariance import fit_information_scale
+
+    other = tmp_path / "seq23"
+    generate_sequence(other, frames=40, seed=23, config=SyntheticConfig(width=320, height=240))
+    raw = _nees_of_run(synthetic_small, 1.0, 1.0)
+    assert raw["frame"].summary()["nees_inside_95"] < 0.5  # over-confident without deflation
+    s = fit_information_scale(raw["1s"].nees, 1.0)
+    s_frame = fit_information_scale(raw["frame"].nees, 1.0)
+    assert 0 < s < 1 and 0 < s_frame < 1
+    held_out = _nees_of_run(other, s, s_frame)
+    for interval in ("frame", "1s"):
+        summary = held_out[interval].summary()
+        assert summary["nees_intervals"] >= 8, summary
+        assert 0.2 < summary["nees_mean"] < 4.0, (interval, summary)
+        assert summary["nees_inside_95"] >= 0.75, (interval, summary)
