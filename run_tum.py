@@ -4,6 +4,7 @@
     python run_tum.py SEQUENCE [--predictor NAME] [--schemes a,b,...] [--out DIR]
                       [--first-frame N] [--max-frames N] [--stride K] [--config FILE]
                       [--map [--map-voxel M] [--map-max-std M]]
+                      [--rerun FILE.rrd] [--rerun-spawn]
 
 With no SEQUENCE, a synthetic TUM-style sequence is generated (or reused from the cache)
 and the full comparison runs on it. Writes DIR/<scheme>/trajectory.txt and covariances.txt
@@ -72,6 +73,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--map-max-std", type=float, default=None,
                    help="drop map points whose posterior std exceeds this, metres "
                         "(default: keep all)")
+    p.add_argument("--rerun", metavar="FILE.rrd",
+                   help="record the run in 3D with Rerun (cameras, pointmaps coloured by "
+                        "weight and epistemic uncertainty, trajectories, pose graph, "
+                        "per-frame scalars); view with `rerun FILE.rrd`")
+    p.add_argument("--rerun-spawn", action="store_true",
+                   help="also open the Rerun viewer live (needs a display)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p.parse_args(argv)
@@ -142,6 +149,12 @@ def check_options(args) -> tuple[tuple[int, int], list[str] | None]:
             MapConfig(voxel_size=args.map_voxel, max_std=args.map_max_std)
         except ConfigError as exc:
             raise SlamError(f"--map-voxel / --map-max-std: {exc}") from None
+    if args.rerun is not None:
+        target = Path(args.rerun)
+        if target.is_dir():
+            raise SlamError(f"--rerun {target}: is a folder; give a file such as run.rrd")
+        if not target.parent.resolve().is_dir():
+            raise SlamError(f"--rerun {target}: folder {target.parent} does not exist")
     return _resolution(args.resolution), _schemes(args.schemes)
 
 
@@ -399,9 +412,18 @@ def _run(args, progress: Progress) -> int:
             from slam.mapping import MapConfig
 
             map_config = MapConfig(voxel_size=args.map_voxel, max_std=args.map_max_std)
+        recorder = None
+        if args.rerun or args.rerun_spawn:
+            from slam.rerun_log import RerunRecorder
+
+            recorder = RerunRecorder(args.rerun, spawn=args.rerun_spawn,
+                                     groundtruth=sequence.groundtruth
+                                     if getattr(sequence, "has_groundtruth", False) else None)
+            stack.callback(recorder.close)
         results = run_comparison(sequence, predictor, schemes, out, config=config,
                                  progress_factory=progress.factory,
-                                 sequence_name=sequence.name, map_config=map_config)
+                                 sequence_name=sequence.name, map_config=map_config,
+                                 recorder=recorder)
         print((out / "results.md").read_text())
         print(f"written: {out}/<scheme>/trajectory.txt, {out}/results.json, {out}/results.md"
               + (", plots" if any("ate_rmse" in r for r in results.values()) else ""))

@@ -165,6 +165,7 @@ class PoseGraph:
         self._estimate = gtsam.Values()  # keyframes known to iSAM2
         self._order: dict[int, int] = {}  # kf_id -> insertion index
         self._num_loops = 0
+        self._edges: list[tuple[int, int, str]] = []
         self._stored_points = 0
         self._marginals: gtsam.Marginals | None = None
 
@@ -182,6 +183,11 @@ class PoseGraph:
     @property
     def num_loop_closures(self) -> int:
         return self._num_loops
+
+    @property
+    def edges(self) -> list[tuple[int, int, str]]:
+        """(i, j, kind) of every constraint added, in order (kind "odometry" or "loop")."""
+        return list(self._edges)
 
     @property
     def num_factors(self) -> int:
@@ -254,6 +260,7 @@ class PoseGraph:
                 raise SlamError(f"constraint ({i}, {j}): {err}") from None
         self._add_factor(factor)
         self._num_loops += int(is_loop)
+        self._edges.append((i, j, c.kind))
 
     def _add_factor(self, factor) -> None:
         self._graph.add(factor)

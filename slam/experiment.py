@@ -145,7 +145,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                    progress_factory: Callable[[str, int], Callable] | None = None,
                    sequence_name: str = "", cache_frames: int = DEFAULT_CACHE_FRAMES,
                    metadata: Mapping | None = None,
-                   map_config=None) -> dict[str, dict]:
+                   map_config=None, recorder=None) -> dict[str, dict]:
     """Run every scheme in ``schemes`` on ``sequence`` and write the comparison to ``out_dir``.
 
     Args:
@@ -166,6 +166,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
             against the sensor-depth reference (``map_*`` metrics); with ground truth also
             the fusion comparison on the default scheme's poses (``map_fusion`` in
             results.json, ``map_risk_coverage.png``). None: no map.
+        recorder: a ``slam.rerun_log.RerunRecorder`` that records every scheme's run
+            frame by frame (None: nothing is recorded, at no cost).
     Returns:
         scheme -> metrics dict (the content of results.json's "schemes").
     """
@@ -195,10 +197,19 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     for scheme in schemes:
         cb = progress_factory(scheme, len(sequence)) if progress_factory else None
         predict_before = predictor.predict_seconds
+        on_frame = None
+        if recorder is not None:
+            options = _scheme_options(config, scheme)
+
+            def on_frame(frame, pred, result, scheme=scheme, options=options):
+                recorder.frame(scheme, frame, pred, result, scheme_options=options)
         try:
             res = run_slam(sequence, predictor, with_scheme(config, scheme),
                            trajectory_path=out_dir / scheme / "trajectory.txt",
-                           covariance_path=out_dir / scheme / "covariances.txt", progress=cb)
+                           covariance_path=out_dir / scheme / "covariances.txt", progress=cb,
+                           on_frame=on_frame)
+            if recorder is not None:
+                recorder.finish(scheme, res)
         finally:
             if cb is not None and hasattr(cb, "close"):
                 cb.close()

@@ -163,6 +163,7 @@ class RunResult:
             map is fused from, ``slam.map_fusion``). About 5 MB each at 320x240: a caller
             that keeps many results should drop it (``dataclasses.replace(r,
             keyframe_data=None)``).
+        edges: (i, j, kind) of every pose-graph constraint ("odometry" or "loop").
     """
 
     timestamps: np.ndarray
@@ -178,6 +179,7 @@ class RunResult:
     covariances: np.ndarray | None = None
     relative_covariances: dict[str, list] | None = None
     keyframe_data: dict | None = None
+    edges: tuple[tuple[int, int, str], ...] = ()
 
     @property
     def fps(self) -> float:
@@ -527,7 +529,8 @@ class Session:
                          frame_seconds=np.asarray(self._frame_seconds),
                          events=tuple(self._events), peak_memory_mb=peak,
                          keyframe_covariances=kf_covs, covariances=frame_covs,
-                         relative_covariances=relative, keyframe_data=dict(self._keyframes))
+                         relative_covariances=relative, keyframe_data=dict(self._keyframes),
+                         edges=tuple(graph.edges))
 
     def _final_covariances(self, T_w_c: np.ndarray):
         """Keyframe marginals, every frame's covariance and the relative covariances of the
@@ -588,7 +591,9 @@ class Session:
 def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None = None, *,
              trajectory_path: str | Path | None = None,
              covariance_path: str | Path | None = None,
-             progress: Callable[[int, TrackResult | None], None] | None = None) -> RunResult:
+             progress: Callable[[int, TrackResult | None], None] | None = None,
+             on_frame: Callable[[Frame, object, FrameResult], None] | None = None
+             ) -> RunResult:
     """Track ``frames`` with ``predictor``'s pointmaps and uncertainty; see module docstring.
 
     Args:
@@ -599,6 +604,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         covariance_path: ``covariances.txt`` of every frame's pose covariance, written the
             same way (``slam.covariance``; needs ``config.covariances``).
         progress: called after each frame with (frame count, tracking result or None).
+        on_frame: called after each frame with (frame, the prepared prediction, its
+            ``FrameResult``), e.g. ``slam.rerun_log.RerunRecorder.frame``; None: no cost.
     """
     session = Session(config, trajectory_path=trajectory_path,
                       covariance_path=covariance_path)
@@ -616,6 +623,8 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     try:
         for frame, pred, predict_seconds in source:
             res = session.step(frame, pred, predict_seconds=predict_seconds)
+            if on_frame is not None:
+                on_frame(frame, pred, res)
             if progress:
                 progress(session.frame_count, res.tracking)
         return session.finish()
