@@ -238,7 +238,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                                               or fusion_run is None):
                 fusion_run = (scheme, res, metrics.pop("_map_alignment"))
             metrics.pop("_map_alignment", None)
-            res = dataclasses.replace(res, keyframe_data=None)  # ~5 MB per keyframe
+        # Keyframes hold ~5 MB each: only the run kept for the fusion comparison keeps them.
+        res = dataclasses.replace(res, keyframe_data=None)
         nees_series = metrics.pop("_nees", None)
         private = {"_tm": tm} if tm is not None else {}
         if nees_series:
