@@ -39,7 +39,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import re
 import shlex
 import sys
 from dataclasses import dataclass
@@ -51,59 +50,31 @@ sys.path.insert(0, str(REPO))
 from datasets.errors import Trust3RError  # noqa: E402
 from slam.errors import SlamError  # noqa: E402
 
+# The spec syntax, the resumable-task check and the statistics are shared with the Ray
+# sweep (``python -m slam.sweep``): one implementation, re-exported here for callers.
+from slam.sweep import (  # noqa: E402, F401
+    CALIBRATION,
+    CALIBRATION_NOTE,
+    METRICS,
+    NO_SEED,
+    SequenceSpec,
+    aggregate,
+    collect_values,
+    frame_range,
+    make_seeded_predictor,
+    mean_std_table_markdown,
+    open_spec,
+    parse_resolution,
+    parse_spec,
+    ratio_table_markdown,
+    results_done,
+    sequence_name,
+    shown_metrics,
+    synthetic_folder,
+)
+from slam.sweep import count as _count  # noqa: E402
+
 log = logging.getLogger("compare_schemes")
-
-METRICS = ("ate_rmse", "rpe_trans_rmse", "rpe_rot_rmse")  # compared per run; lower is better
-#: Pose-covariance calibration (``slam.covariance``), reported per sequence, not as ratios:
-#: 1 (NEES/dof) and 0.95 (inside the bound) are calibrated, lower is not better.
-CALIBRATION = ("nees_mean", "nees_inside_95", "nees_frame_mean", "nees_frame_inside_95")
-NO_SEED = "none"  # seed label of a predictor without seeds
-_RANGE = re.compile(r"^(\d*):(\d*)$")
-
-
-@dataclass(frozen=True)
-class SequenceSpec:
-    """A parsed --sequences entry.
-
-    Attributes:
-        text: the entry as given.
-        path: the sequence folder, or None for a synthetic entry.
-        first, stop: frame range [first, stop) (stop None: to the end).
-        synthetic_seed, synthetic_frames: the generator's seed and length, or None.
-    """
-
-    text: str
-    path: Path | None = None
-    first: int = 0
-    stop: int | None = None
-    synthetic_seed: int | None = None
-    synthetic_frames: int | None = None
-
-
-def parse_spec(text: str) -> SequenceSpec:
-    """``PATH``, ``PATH@FIRST:STOP`` or ``synthetic:SEED:FRAMES`` -> ``SequenceSpec``."""
-    if text.startswith("synthetic:"):
-        parts = text.split(":")
-        try:
-            seed, frames = (int(p) for p in parts[1:])
-        except ValueError:
-            raise SlamError(f"sequence {text!r}: expected synthetic:SEED:FRAMES with integers, "
-                            "e.g. synthetic:7:300") from None
-        if frames < 1:
-            raise SlamError(f"sequence {text!r}: FRAMES must be >= 1, got {frames}")
-        return SequenceSpec(text, synthetic_seed=seed, synthetic_frames=frames)
-    path, at, rng = text.rpartition("@")
-    if not at or not _RANGE.match(rng):
-        if at and ":" in rng:
-            raise SlamError(f"sequence {text!r}: expected PATH@FIRST:STOP with integers, "
-                            f"got range {rng!r}")
-        return SequenceSpec(text, path=Path(text))
-    first_s, stop_s = _RANGE.match(rng).groups()
-    first = int(first_s) if first_s else 0
-    stop = int(stop_s) if stop_s else None
-    if stop is not None and stop <= first:
-        raise SlamError(f"sequence {text!r}: empty frame range {first}:{stop}")
-    return SequenceSpec(text, path=Path(path), first=first, stop=stop)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -117,77 +88,11 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def parse_resolution(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise SlamError(f"--resolution: expected WxH like 320x240, got {text!r}") from None
-    if w <= 0 or h <= 0:
-        raise SlamError(f"--resolution: width and height must be positive, got {text!r}")
-    return w, h
-
-
-def _frame_range(spec: SequenceSpec, max_frames: int | None) -> tuple[int, int | None]:
-    stop = spec.stop
-    if max_frames is not None:
-        stop = spec.first + max_frames if stop is None else min(stop, spec.first + max_frames)
-    return spec.first, stop
-
-
-def sequence_name(spec: SequenceSpec, folder: Path, max_frames: int | None) -> str:
-    """Folder-safe name of the frames a spec selects, e.g. ``redkitchen_first1000_700-1000``."""
-    first, stop = _frame_range(spec, max_frames)
-    if first == 0 and stop is None:
-        return folder.name
-    return f"{folder.name}_{first}-{'end' if stop is None else stop}"
-
-
-def synthetic_folder(cache: Path, seed: int, frames: int, progress: bool) -> Path:
-    """The synthetic sequence ``seed``/``frames``, generated once by ``run_tum``."""
-    import run_tum
-
-    return run_tum.default_sequence(cache, frames, progress, seed=seed)
-
-
-def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
-              resolution: tuple[int, int]):
-    """The frames of ``spec`` (in ``folder``) as a re-iterable sequence with ground truth."""
-    first, stop = _frame_range(spec, max_frames)
-    count = None if stop is None else stop - first
-    from datasets import open_sequence
-
-    sequence = open_sequence(folder, first_frame=first, max_frames=count, resize=resolution,
-                             undistort=True)
-    if len(sequence) == 0:
-        raise SlamError(f"sequence {spec.text!r}: no frames in range {first}:{stop}")
-    if not getattr(sequence, "has_groundtruth", False):
-        raise SlamError(f"sequence {spec.text!r}: no ground truth; schemes are compared on "
-                        "ATE/RPE")
-    return sequence
-
-
 def _option(text: str) -> tuple[str, str]:
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise SlamError(f"--predictor-option {text!r}: expected KEY=VALUE")
     return key, value
-
-
-def make_seeded_predictor(name: str, seed: int, options: dict | None = None):
-    """``(make_predictor(name, seed=seed, **options), True)``, or
-    ``(make_predictor(name, **options), False)`` when the predictor has no ``seed`` option
-    (its factory rejects the keyword)."""
-    from uncertainty.predictors import make_predictor
-
-    options = dict(options or {})
-    try:
-        return make_predictor(name, seed=seed, **options), True
-    except (Trust3RError, TypeError) as exc:
-        # Only "this factory takes no seed": any other failure (a missing checkpoint for
-        # this seed, say) must not silently fall back to an unseeded predictor.
-        if "unexpected keyword argument 'seed'" not in str(exc):
-            raise
-    return make_predictor(name, **options), False
 
 
 @dataclass(frozen=True)
@@ -209,7 +114,7 @@ class Task:
 
 def task_metadata(task: Task, args) -> dict:
     """What identifies a task's results: a results.json with other values is not ours."""
-    first, stop = _frame_range(task.spec, args.max_frames)
+    first, stop = frame_range(task.spec, args.max_frames)
     return {"sequence": task.sequence, "folder": str(task.folder.resolve()),
             "frames": [first, stop], "seed": task.seed, "predictor": args.predictor,
             "predictor_options": sorted(args.predictor_option),
@@ -218,76 +123,21 @@ def task_metadata(task: Task, args) -> dict:
 
 
 def task_done(task: Task, schemes, meta: dict) -> bool:
-    """True when ``task.out/results.json`` lists every scheme in ``schemes`` for this task.
-
-    Raises:
-        SlamError: the results there were made by another task (other frames, predictor,
-            ...): writing over them would silently mix two experiments.
-    """
-    path = task.out / "results.json"
-    if not path.is_file():
-        return False
-    try:
-        done = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise SlamError(f"{path}: not valid JSON ({exc}); remove it to rerun") from None
-    theirs = done.get("task")
-    if theirs != meta:
-        diff = ("no task recorded" if not isinstance(theirs, dict) else ", ".join(
-            f"{k} {theirs.get(k)!r} (now {v!r})" for k, v in meta.items() if theirs.get(k) != v))
-        raise SlamError(f"{path} was written by another task: {diff}; use another --out")
-    return all(s in done.get("schemes", {}) for s in schemes)
+    """True when ``task.out/results.json`` lists every scheme in ``schemes`` for this task
+    (``slam.sweep.results_done``; results of another task are a ``SlamError``)."""
+    return results_done(task.out, schemes, meta)
 
 
 def collect(tasks: list[Task], schemes) -> dict[str, dict[str, dict]]:
     """metric -> scheme -> run id -> value, read from every task's results.json."""
-    values = {m: {s: {} for s in schemes} for m in METRICS + CALIBRATION}
-    for task in tasks:
-        done = json.loads((task.out / "results.json").read_text())["schemes"]
-        for m in METRICS + CALIBRATION:
-            for s in schemes:
-                values[m][s][task.run_id] = done.get(s, {}).get(m)
-    return values
-
-
-def aggregate(values: dict[str, dict[str, dict]], *, reference: str, n_boot: int,
-              confidence: float, method: str) -> dict:
-    """Per-sequence mean/std over seeds and per-scheme ratio summaries (JSON-safe)."""
-    from slam.statistics import mean_std, paired_ratios, ratio_summary
-
-    sequences = list(dict.fromkeys(rid[0] for per in values[METRICS[0]].values() for rid in per))
-    per_sequence = {}
-    for seq in sequences:
-        per_sequence[seq] = {}
-        for m in METRICS + CALIBRATION:
-            stats = mean_std({s: {rid[1]: v for rid, v in runs.items() if rid[0] == seq}
-                              for s, runs in values[m].items()})
-            for s, ms in stats.items():
-                per_sequence[seq].setdefault(s, {})[m] = ms.to_dict()
-    ratios = {}
-    for m in METRICS:
-        ratios[m] = {}
-        for s, r in paired_ratios(values[m], reference).items():
-            summary = ratio_summary(r, n_boot=n_boot, confidence=confidence, method=method)
-            ratios[m][s] = {**summary.to_dict(),
-                            "per_run": {"/".join(rid): v for rid, v in r.as_dict().items()}}
-    return {"per_sequence": per_sequence, "ratios": ratios}
+    return collect_values({task.run_id: json.loads((task.out / "results.json").read_text())
+                           ["schemes"] for task in tasks}, schemes)
 
 
 # ------------------------------------------------------------------ report
 
 
-def _fmt(value, spec: str = ".4f") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def _count(n: int, what: str) -> str:
-    return f"{n} {what}{'' if n == 1 else 's'}"
-
-
 def report_markdown(report: dict) -> str:
-    from slam.evaluation import COLUMNS
-
     ref, conf = report["reference"], report["confidence"]
     lines = ["# Paired comparison of weighting schemes", "", f"`{report['command']}`", ""]
     seeds = (f"seeds {', '.join(map(str, report['seeds']))}" if report["seeded"] else
@@ -301,37 +151,11 @@ def report_markdown(report: dict) -> str:
               "then seeds within them)"
               + ("; one run gives no interval." if n_runs < 2 else "."), ""]
     lines += [f"## Ratio to `{ref}` (mean over runs [{conf:.0%} interval]; < 1 is better)", ""]
-    heads = [COLUMNS[m].header.split(" (")[0] for m in METRICS]
-    lines += ["| scheme | " + " | ".join(heads) + " | geo. mean ATE | runs |",
-              "|---|" + "---:|" * (len(METRICS) + 2)]
-    for s in report["schemes"]:
-        cells = []
-        for m in METRICS:
-            r = report["ratios"][m][s]
-            cell = _fmt(r["mean"], ".3f")
-            if r["ci_low"] is not None:
-                cell += f" [{r['ci_low']:.3f}, {r['ci_high']:.3f}]"
-            cells.append(cell)
-        ate = report["ratios"][METRICS[0]][s]
-        lines.append(f"| {s} | " + " | ".join(cells)
-                     + f" | {_fmt(ate['geometric_mean'], '.3f')} | {ate['n']} |")
-    shown = METRICS + tuple(m for m in CALIBRATION if any(
-        m in per.get(s, {}) for per in report["per_sequence"].values() for s in per))
-    lines += ["", "## Per sequence (mean ± std over seeds)", "",
-              "NEES/dof and the fraction inside the 95 % chi-square bound measure the pose "
-              "covariances (`slam.covariance`): 1 and 0.95 are calibrated.", ""]
+    lines += ratio_table_markdown(report["ratios"], report["schemes"])
+    shown = shown_metrics(list(report["per_sequence"].values()))
+    lines += ["", "## Per sequence (mean ± std over seeds)", "", CALIBRATION_NOTE, ""]
     for seq, per in report["per_sequence"].items():
-        lines += [f"### {seq}", "", "| scheme | " + " | ".join(COLUMNS[m].header for m in shown)
-                  + " | runs |", "|---|" + "---:|" * (len(shown) + 1)]
-        for s in report["schemes"]:
-            cells = []
-            for m in shown:
-                ms = per[s].get(m, {"mean": None, "std": None})
-                cell = _fmt(ms["mean"], COLUMNS[m].fmt)
-                if ms["std"] is not None:
-                    cell += f" ± {ms['std']:{COLUMNS[m].fmt}}"
-                cells.append(cell)
-            lines.append(f"| {s} | " + " | ".join(cells) + f" | {per[s][METRICS[0]]['n']} |")
+        lines += [f"### {seq}", ""] + mean_std_table_markdown(per, report["schemes"], shown)
         lines.append("")
     return "\n".join(lines)
 
