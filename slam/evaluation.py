@@ -173,7 +173,8 @@ def associate(
 
     Candidates are all pairs with ``|gt_t[j] - est_t[i]| < max_diff`` (strict, as in
     TUM); they are taken in order of (difference, gt stamp, est stamp), skipping pairs
-    whose stamps are already used.
+    whose stamps are already used. The one implementation is ``datasets.tum.associate``
+    (ground truth as associate.py's first list); this wrapper orders by estimate.
 
     Args:
         est_t: (N,) float64 strictly increasing estimate timestamps, seconds.
@@ -185,32 +186,14 @@ def associate(
     """
     if not (math.isfinite(max_diff) and max_diff > 0):
         raise EvaluationError(f"max_diff must be a positive number of seconds, got {max_diff!r}")
-    est_t = np.asarray(est_t, dtype=np.float64)
-    gt_t = np.asarray(gt_t, dtype=np.float64)
-    lo = np.searchsorted(gt_t, est_t - max_diff, side="left")
-    hi = np.searchsorted(gt_t, est_t + max_diff, side="right")
-    counts = hi - lo
-    cand_est = np.repeat(np.arange(est_t.size), counts)
-    rank_in_window = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    cand_gt = np.repeat(lo, counts) + rank_in_window
-    diff = np.abs(gt_t[cand_gt] - est_t[cand_est])
-    inside = diff < max_diff
-    cand_est, cand_gt, diff = cand_est[inside], cand_gt[inside], diff[inside]
-    # Python's sort of (diff, a, b) tuples in associate.py, a = gt stamp, b = est stamp.
-    order = np.lexsort((est_t[cand_est], gt_t[cand_gt], diff))
-    used_est = np.zeros(est_t.size, dtype=bool)
-    used_gt = np.zeros(gt_t.size, dtype=bool)
-    idx_est, idx_gt = [], []
-    for k in order:  # a few candidates per pose; the greedy pass is inherently sequential
-        i, j = cand_est[k], cand_gt[k]
-        if not (used_est[i] or used_gt[j]):
-            used_est[i] = used_gt[j] = True
-            idx_est.append(i)
-            idx_gt.append(j)
-    idx_est_arr = np.asarray(idx_est, dtype=np.int64)
-    idx_gt_arr = np.asarray(idx_gt, dtype=np.int64)
-    by_time = np.argsort(idx_est_arr, kind="stable")
-    return idx_est_arr[by_time], idx_gt_arr[by_time]
+    from datasets.tum import associate as tum_associate
+
+    # associate.py's first list is the ground truth: ties rank by (diff, gt, est) stamps.
+    idx_gt, idx_est = tum_associate(np.asarray(gt_t, dtype=np.float64),
+                                    np.asarray(est_t, dtype=np.float64),
+                                    max_difference=max_diff)
+    by_time = np.argsort(idx_est, kind="stable")
+    return idx_est[by_time], idx_gt[by_time]
 
 
 def _matched(est_t: np.ndarray, gt_t: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
