@@ -67,8 +67,8 @@ METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0", "backbone", "conf", "hetero
 NIW_METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0")
 #: Uncertainty readouts of ``MethodOutput.unc`` per method (first: the default ranking).
 READOUTS: dict[str, tuple[str, ...]] = {
-    "trust3r": ("epistemic", "total", "aleatoric"),
-    "trust3r_x0": ("epistemic", "total", "aleatoric"),
+    "trust3r": ("epistemic", "total", "aleatoric", "epistemic_ray"),
+    "trust3r_x0": ("epistemic", "total", "aleatoric", "epistemic_ray"),
     "backbone": ("neg_log_conf",),
     "conf": ("neg_log_conf",),
     "hetero": ("total",),
@@ -267,6 +267,12 @@ def run_method(method: str, backbone_out: BackboneOutput, head: nn.Module | None
         if readouts:
             dec = niw_decompose(kappa, nu, L, niw_variant)
             unc = {name: dec.readout(name) for name in ("epistemic", "total", "aleatoric")}
+            # The epistemic variance along the pixel's viewing ray, r^T Var[mu] r: the only
+            # direction same-pixel labels identify (a diagnostic readout; the paper ranks by
+            # the trace, which stays the default).
+            ray = torch.nn.functional.normalize(X0, dim=-1)
+            unc["epistemic_ray"] = torch.einsum("...i,...ij,...j->...", ray, dec.epistemic,
+                                                ray)
             var_axes = torch.diagonal(dec.predictive, dim1=-2, dim2=-1)
         m = out.m.float() if gated_residual else X0
         return MethodOutput(points=m, unc=unc, kappa=kappa, nu=nu, L=L, var_axes=var_axes,
