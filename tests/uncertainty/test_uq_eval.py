@@ -228,7 +228,8 @@ def test_trust3r_rows_average_over_the_seeds_present(synthetic_test_dir, tmp_pat
     for alignment in ("raw", "robust"):
         for stratum in STRATA:
             std = result["seed_std"][alignment][stratum]
-            assert sorted(std) == ["trust3r/aleatoric", "trust3r/epistemic", "trust3r/total"]
+            assert sorted(std) == ["trust3r/aleatoric", "trust3r/epistemic",
+                                   "trust3r/epistemic_ray", "trust3r/total"]
             for key in ("aurc", "spearman", "nll", "mae"):
                 v0, v1 = (result["per_seed"][k][alignment][stratum]["trust3r/epistemic"][key]
                           for k in ("0", "1"))
