@@ -12,7 +12,7 @@ fi
 python -m pip install -q --upgrade pip
 python -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || python -m pip install -q torch==2.13.0
-python -m pip install -q -e ".[dev]"
+python -m pip install -q -e ".[dev,sweep,viz]"
 # open3d needs libusb-1.0 at import time; install it only when the import fails on it.
 if ! python -c "import open3d" 2>/dev/null; then
   if [ "$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi

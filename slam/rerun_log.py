@@ -65,8 +65,11 @@ class RerunRecorder:
 
     def __init__(self, path: str | Path | None = None, *, spawn: bool = False,
                  groundtruth: tuple[np.ndarray, np.ndarray] | None = None, stride: int = 6):
-        import rerun as rr
-
+        try:
+            import rerun as rr
+        except ImportError:
+            raise SlamError("--rerun needs the Rerun SDK, which is not installed: "
+                            "pip install -e '.[viz]'") from None
         if path is None and not spawn:
             raise SlamError("RerunRecorder: give a path, spawn=True, or both")
         self._rr = rr
