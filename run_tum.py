@@ -225,38 +225,17 @@ def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None 
 
     seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
     folder = synthetic_folder(cache, frames, seed)
-    done = folder / ".complete"
-    if done.is_file():
-        log.info("reusing cached synthetic sequence %s", folder)
-        return folder
-    # One generator at a time: a second process waits for the first, then reuses its output.
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    with open(folder.parent / f".{folder.name}.lock", "a") as lock:
-        try:
-            import fcntl
-        except ImportError:  # not POSIX: no lock
-            fcntl = None
-        if fcntl is not None:
-            try:
-                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log.info("waiting for another process generating %s", folder)
-                fcntl.flock(lock, fcntl.LOCK_EX)
-        if done.is_file():
-            log.info("reusing cached synthetic sequence %s", folder)
-            return folder
-        log.info("generating synthetic sequence %s (%d frames)", folder, frames)
-        bar = None
-        if progress:
-            from tqdm import tqdm
+    bar = None
+    if progress and not (folder / synthetic.COMPLETE_MARKER).is_file():
+        from tqdm import tqdm
 
-            bar = tqdm(total=frames, desc="synthetic", unit="frame")
-        synthetic.generate_sequence(folder, frames=frames, seed=seed, overwrite=True,
-                                    progress=(lambda n: bar.update(1)) if bar else None)
+        bar = tqdm(total=frames, desc="synthetic", unit="frame")
+    try:
+        return synthetic.cached_sequence(folder, frames=frames, seed=seed,
+                                         progress=(lambda n: bar.update(1)) if bar else None)
+    finally:
         if bar:
             bar.close()
-        done.write_text("ok\n")
-    return folder
 
 
 class Interrupted(KeyboardInterrupt):

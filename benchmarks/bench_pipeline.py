@@ -82,14 +82,10 @@ def accuracy(data: Path, schemes: list[str], resolution=(320, 240), peers: bool 
 
 
 def scaling(frames: int, cache: Path, block: int = 200) -> dict:
-    from datasets.synthetic import SyntheticConfig, generate_sequence
+    from datasets.synthetic import SyntheticConfig, cached_sequence
 
-    folder = cache / f"bench_scaling_seed13_{frames}f_320"
-    if not (folder / ".complete").is_file():
-        print(f"generating {frames} synthetic frames at 320x240 into {folder} ...", flush=True)
-        generate_sequence(folder, frames=frames, seed=13,
-                          config=SyntheticConfig(width=320, height=240), overwrite=True)
-        (folder / ".complete").write_text("ok\n")
+    folder = cached_sequence(cache / f"bench_scaling_seed13_{frames}f_320", frames=frames,
+                             seed=13, config=SyntheticConfig(width=320, height=240))
     seq = TumSequence(folder)
     t0 = time.perf_counter()
     res = run_slam(seq, make_predictor("sensor"), PipelineConfig(track_memory=False))

@@ -96,16 +96,11 @@ def _ratio(x: float, base: float) -> float:
 
 def sequence_folder(cache: Path, frames: int) -> Path:
     """The cached synthetic sequence of ``frames`` frames (seed 13, 320x240), made once."""
-    from datasets.synthetic import SyntheticConfig, generate_sequence
+    from datasets.synthetic import SyntheticConfig, cached_sequence
 
-    folder = cache / f"bench_scaling_seed{SEED}_{frames}f_{SOURCE_SIZE[0]}"
-    if not (folder / ".complete").is_file():
-        log.warning("generating %d synthetic frames at %dx%d into %s", frames, *SOURCE_SIZE,
-                    folder)
-        generate_sequence(folder, frames=frames, seed=SEED, overwrite=True,
-                          config=SyntheticConfig(width=SOURCE_SIZE[0], height=SOURCE_SIZE[1]))
-        (folder / ".complete").write_text("ok\n")
-    return folder
+    return cached_sequence(cache / f"bench_scaling_seed{SEED}_{frames}f_{SOURCE_SIZE[0]}",
+                           frames=frames, seed=SEED,
+                           config=SyntheticConfig(width=SOURCE_SIZE[0], height=SOURCE_SIZE[1]))
 
 
 # --------------------------------------------------------------------------- one run

@@ -45,17 +45,11 @@ SCHEMES = ["uniform", "sensor"]
 
 
 def _sequences(cache: Path, n: int, frames: int) -> list[Path]:
-    from datasets.synthetic import SyntheticConfig, generate_sequence
+    from datasets.synthetic import SyntheticConfig, cached_sequence
 
-    folders = []
-    for k in range(n):
-        folder = cache / f"bench_sweep_seed{101 + k}_{frames}f"
-        if not (folder / ".complete").is_file():
-            generate_sequence(folder, frames=frames, seed=101 + k, overwrite=True,
-                              config=SyntheticConfig(width=320, height=240))
-            (folder / ".complete").write_text("ok\n")
-        folders.append(folder)
-    return folders
+    return [cached_sequence(cache / f"bench_sweep_seed{101 + k}_{frames}f", frames=frames,
+                            seed=101 + k, config=SyntheticConfig(width=320, height=240))
+            for k in range(n)]
 
 
 def _tracking_fps(out: Path, tasks) -> list[float]:

@@ -37,14 +37,10 @@ def open_spec(spec: str, cache: Path):
     from datasets import open_sequence
 
     if spec.startswith("synthetic:"):
-        from datasets import synthetic
+        import run_tum
 
         _, seed, frames = spec.split(":")
-        folder = cache / f"synthetic_seed{seed}_{frames}f"
-        if not (folder / ".complete").is_file():
-            synthetic.generate_sequence(folder, frames=int(frames), seed=int(seed),
-                                        overwrite=True)
-            (folder / ".complete").write_text("ok\n")
+        folder = run_tum.default_sequence(cache, int(frames), False, seed=int(seed))
         return open_sequence(folder, resize=(320, 240)), f"synthetic{seed}"
     path, _, rng = spec.partition("@")
     first, stop = (int(v) for v in rng.split(":")) if rng else (0, None)

@@ -330,6 +330,52 @@ def _metadata(plan: SequencePlan, frames: int) -> dict:
     }
 
 
+#: Marker file of a completely generated sequence (``cached_sequence``).
+COMPLETE_MARKER = ".complete"
+
+
+def cached_sequence(
+    out_dir: str | Path,
+    *,
+    frames: int,
+    seed: int,
+    config: SyntheticConfig | None = None,
+    progress: Callable[[int], object] | None = None,
+) -> Path:
+    """``generate_sequence`` once: reuse ``out_dir`` when its ``.complete`` marker exists.
+
+    One generator at a time: a second process asking for the same folder waits on a lock
+    file next to it (``.<name>.lock``, POSIX ``flock``) and then reuses the first one's
+    output; a folder left half-written by an interrupted generation (no marker) is
+    regenerated. The marker is written only after every frame is on disk.
+    """
+    out_dir = Path(out_dir)
+    done = out_dir / COMPLETE_MARKER
+    if done.is_file():
+        logger.info("reusing cached synthetic sequence %s", out_dir)
+        return out_dir
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    with open(out_dir.parent / f".{out_dir.name}.lock", "a") as lock:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            fcntl = None
+        if fcntl is not None:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                logger.info("waiting for another process generating %s", out_dir)
+                fcntl.flock(lock, fcntl.LOCK_EX)
+        if done.is_file():
+            logger.info("reusing cached synthetic sequence %s", out_dir)
+            return out_dir
+        logger.info("generating synthetic sequence %s (%d frames)", out_dir, frames)
+        generate_sequence(out_dir, frames=frames, seed=seed, config=config, progress=progress,
+                          overwrite=True)
+        done.write_text("ok\n")
+    return out_dir
+
+
 def generate_sequence(
     out_dir: str | Path,
     *,

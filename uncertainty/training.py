@@ -305,21 +305,12 @@ CHECK_DATA = DataSpec(seeds=(VAL_SEEDS[0],), frames=3)
 def ensure_synthetic_data(root: str | Path, spec: DataSpec,
                           progress: Callable[[int], object] | None = None) -> list[Path]:
     """Generate (once) and return the sequence folders of ``spec`` under ``root``."""
-    from datasets.synthetic import SyntheticConfig, generate_sequence
+    from datasets.synthetic import SyntheticConfig, cached_sequence
 
     root = Path(root)
-    folders = []
-    for seed in spec.seeds:
-        out = root / spec.folder_name(seed)
-        if not (out / "gt_depth.txt").is_file() or len(
-            tum.read_file_list(out / "gt_depth.txt")[0]
-        ) < spec.frames:
-            generate_sequence(out, frames=spec.frames, seed=seed, overwrite=True,
-                              progress=progress,
-                              config=SyntheticConfig(width=spec.width, height=spec.height,
-                                                     fps=spec.fps))
-        folders.append(out)
-    return folders
+    config = SyntheticConfig(width=spec.width, height=spec.height, fps=spec.fps)
+    return [cached_sequence(root / spec.folder_name(seed), frames=spec.frames, seed=seed,
+                            config=config, progress=progress) for seed in spec.seeds]
 
 
 @dataclass(frozen=True)
