@@ -241,7 +241,8 @@ class PoseGraph:
             )
             factor = dense_pair_factor(
                 _key(i), _key(j), corr,
-                robust=cfg.point_robust, k=cfg.point_robust_k, scale=cfg.info_scale * boost,
+                robust=cfg.point_robust, k=cfg.point_robust_k,
+                scale=(cfg.info_scale if c.deflate else 1.0) * boost,
                 edge_robust=edge_robust, edge_k=cfg.loop_robust_k, T_i_j_ref=T_i_j,
             )  # fmt: skip
             self._stored_points += len(corr)
@@ -252,8 +253,9 @@ class PoseGraph:
             if cfg.factor == "dense":
                 logger.debug("edge (%d, %d) has no correspondences: between summary", i, j)
             try:
+                scale = cfg.info_scale if c.deflate else 1.0
                 factor = between_summary_factor(
-                    _key(i), _key(j), T_i_j, cfg.info_scale * np.asarray(c.info, dtype=np.float64),
+                    _key(i), _key(j), T_i_j, scale * np.asarray(c.info, dtype=np.float64),
                     robust=edge_robust, k=cfg.loop_robust_k,
                 )  # fmt: skip
             except SlamError as err:

@@ -390,14 +390,12 @@ class Session:
                                                f"({why}); pose from the motion model")
                 self._lost = True
                 if n_valid >= min_inliers:
-                    # Restart on this frame: a new keyframe bridged by a weak motion-model edge.
-                    # Divided by info_scale: the backend deflates every edge by it, but this
-                    # prior is a stated sigma, not a sum over correlated points.
+                    # Restart on this frame: a new keyframe bridged by a weak motion-model edge,
+                    # a stated sigma rather than a sum over correlated points: not deflated.
                     c = self.config
                     info = np.diag([1 / c.lost_sigma_rot**2] * 3 + [1 / c.lost_sigma_trans**2] * 3)
-                    edge = Constraint(i=kf.kf_id, j=-1, T_i_j=T_kf_pred,
-                                      info=info / c.backend.info_scale, corr=None,
-                                      kind="odometry", inlier_fraction=0.0)
+                    edge = Constraint(i=kf.kf_id, j=-1, T_i_j=T_kf_pred, info=info, corr=None,
+                                      kind="odometry", inlier_fraction=0.0, deflate=False)
                     T_w_c, T_kf_c = self._switch_keyframe(frame, pred, T_w_c, edge)
                     new_keyframe = True
                     self._event(frame, "recovered",

@@ -39,6 +39,9 @@ class Constraint:
         corr: correspondences for a dense factor, or None (then only ``info`` is used).
         kind: "odometry" or "loop".
         inlier_fraction: fraction of associated points kept as inliers (tracking quality).
+        deflate: whether the backend deflates ``info`` by ``BackendConfig.info_scale``
+            (True for measured edges, a sum over correlated points; False for a stated
+            prior such as the motion-model edge that bridges a tracking loss).
     """
 
     i: int
@@ -48,3 +51,4 @@ class Constraint:
     corr: Correspondences | None = None
     kind: str = "odometry"
     inlier_fraction: float = 1.0
+    deflate: bool = True

@@ -205,6 +205,29 @@ def test_marginal_covariance_spd_shrinks_with_points_and_deflation():
     np.testing.assert_allclose(covs[(1000, 0.1)], 10 * covs[(1000, 1.0)], rtol=1e-4)
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.034])
+def test_undeflated_prior_edge_keeps_its_stated_information(scale):
+    """A stated prior (the motion-model edge over a tracking loss) is not a sum over
+    correlated points: ``deflate=False`` keeps its information whatever info_scale is."""
+    T_i_j = se3_exp(np.array([0.02, 0.01, -0.03, 0.1, 0.0, 0.0]))
+    info = np.diag([1 / 0.05**2] * 3 + [1 / 0.05**2] * 3)
+    graph = PoseGraph(dataclasses.replace(PLAIN, info_scale=scale))
+    graph.add_keyframe(0, np.eye(4))
+    graph.add_keyframe(1, T_i_j)
+    graph.add_constraint(Constraint(i=0, j=1, T_i_j=T_i_j, info=info, corr=None,
+                                    deflate=False))
+    graph.update()
+    np.testing.assert_allclose(graph.marginal_covariance(1), np.linalg.inv(info), rtol=1e-6,
+                               atol=1e-12)
+    deflated = PoseGraph(dataclasses.replace(PLAIN, info_scale=0.25))
+    deflated.add_keyframe(0, np.eye(4))
+    deflated.add_keyframe(1, T_i_j)
+    deflated.add_constraint(Constraint(i=0, j=1, T_i_j=T_i_j, info=info, corr=None))
+    deflated.update()
+    np.testing.assert_allclose(deflated.marginal_covariance(1), 4 * np.linalg.inv(info),
+                               rtol=1e-6, atol=1e-12)
+
+
 @pytest.mark.parametrize("factor", ["dense", "between"])
 def test_cauchy_loop_edge_suppresses_wrong_loop_closure(factor):
     rng = np.random.default_rng(5)
