@@ -232,11 +232,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
             if nees:
                 metrics["_nees"] = nees
         if map_config is not None:
-            reference = _map_scheme(out_dir, scheme, res, config, map_config, metrics,
-                                    sequence, gt, reference, tm)
+            reference, build = _map_scheme(out_dir, scheme, res, config, map_config,
+                                           metrics, sequence, gt, reference, tm)
             if "map_accuracy" in metrics and (scheme == header["default_scheme"]
                                               or fusion_run is None):
-                fusion_run = (scheme, res, metrics.pop("_map_alignment"))
+                fusion_run = (scheme, res, metrics.pop("_map_alignment"), build)
             metrics.pop("_map_alignment", None)
         # Keyframes hold ~5 MB each: only the run kept for the fusion comparison keeps them.
         res = dataclasses.replace(res, keyframe_data=None)
@@ -252,7 +252,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
         header["map_fusion"] = _map_fusion(out_dir, *fusion_run, config, map_config,
                                            reference, first)
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
-    fusion_run = None
+    fusion_run = None  # releases the kept run's keyframes before the plots
     log.info("predictor ran on %d frames (%.1f s); %d predictions reused", predictor.calls,
              predictor.predict_seconds, predictor.hits)
     tracking_fps = evaluation.Column("tracking_fps", "tracking speed (frames/s)", ".1f", "higher")
@@ -332,7 +332,8 @@ def _aligned(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
 def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConfig,
                 map_config, metrics: dict, sequence, gt, reference, tm):
     """Fuse, write and score one scheme's map into ``metrics``; returns the reference
-    points (built on first use; None without ground truth). The map is scored in the
+    points (built on first use; None without ground truth) and the map (``MapBuild``, or
+    None when it could not be fused). The map is scored in the
     ground-truth frame after ``slam.map_fusion.pose_alignment`` of the trajectory, so its
     accuracy includes the pose errors it was fused with."""
     from slam import mapping
@@ -344,7 +345,7 @@ def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConf
     except SlamError as exc:
         log.warning("%s: no map (%s)", scheme, exc)
         metrics["map_error"] = str(exc)
-        return reference
+        return reference, None
     mapping.write_ply(out_dir / scheme / "map.ply", build.points)
     mapping.render_png(out_dir / scheme / "map.png", build.points,
                        title=f"{scheme}: fused map, posterior std")
@@ -360,10 +361,10 @@ def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConf
         except SlamError as exc:
             log.warning("%s: map not scored (%s)", scheme, exc)
             metrics["map_error"] = str(exc)
-            return reference
+            return reference, build
         metrics.update(mapping.map_metrics(_aligned(build.points.points, S), reference))
         metrics["_map_alignment"] = S
-    return reference
+    return reference, build
 
 
 #: Weightings of the map-fusion comparison (on one run's poses), where the prediction has
@@ -372,11 +373,12 @@ MAP_FUSION_WEIGHTINGS = ("uniform", "conf")
 
 
 def _map_fusion(out_dir: Path, run_scheme: str, run: RunResult, alignment: np.ndarray,
-                config: PipelineConfig, map_config, reference: np.ndarray,
+                run_build, config: PipelineConfig, map_config, reference: np.ndarray,
                 prediction) -> dict:
     """Uniform, confidence and the default scheme's weighting fused on the same poses
     (``run``'s keyframes): map metrics and risk-coverage of filtering by each map's
-    posterior variance, at equal kept fractions."""
+    posterior variance, at equal kept fractions. ``run_build`` is the map ``run_scheme``'s
+    own weighting already gave on these poses (reused, not fused again)."""
     from slam import mapping, plotting
     from slam.map_fusion import fuse_keyframes
 
@@ -388,8 +390,9 @@ def _map_fusion(out_dir: Path, run_scheme: str, run: RunResult, alignment: np.nd
     curves = {}
     for name in names:
         try:
-            build = fuse_keyframes(run.keyframe_data or {}, run.keyframe_poses, name,
-                                   map_config, options=_scheme_options(config, name))
+            build = run_build if name == run_scheme else fuse_keyframes(
+                run.keyframe_data or {}, run.keyframe_poses, name, map_config,
+                options=_scheme_options(config, name))
         except SlamError as exc:
             out["weightings"][name] = {"map_error": str(exc)}
             continue
