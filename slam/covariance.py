@@ -45,6 +45,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from slam.errors import SlamError
+from slam.geometry import se3_inv
 
 __all__ = [
     "COVARIANCE_HEADER", "CovarianceWriter", "NEESReport", "RelativeCovariance",
@@ -70,14 +71,6 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return gtsam.Pose3(np.asarray(T, dtype=np.float64)).AdjointMap()
 
 
-def _inv(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
 def _sym(P: np.ndarray) -> np.ndarray:
     return 0.5 * (P + P.T)
 
@@ -100,7 +93,7 @@ def compose_frame_covariance(T_k_c: np.ndarray, P_k: np.ndarray, P_t: np.ndarray
                              ) -> np.ndarray:
     """Covariance of ``T_w_c = T_w_k T_k_c``: ``Ad(T_k_c^-1) P_k Ad^T + P_t`` (module
     docstring); P_k of the keyframe, P_t of the tracking estimate ``T_k_c``."""
-    A = adjoint(_inv(np.asarray(T_k_c, dtype=np.float64)))
+    A = adjoint(se3_inv(T_k_c))
     return _sym(A @ np.asarray(P_k, dtype=np.float64) @ A.T + np.asarray(P_t, np.float64))
 
 
@@ -135,9 +128,9 @@ def relative_covariance(T_ka_a: np.ndarray, T_kb_b: np.ndarray, T_a_b: np.ndarra
             ``same_keyframe``.
         P_ta, P_tb: (6, 6) covariances of the two tracking estimates (zeros for a keyframe).
     """
-    A_ab = adjoint(_inv(T_a_b))
-    Ja = -A_ab @ adjoint(_inv(T_ka_a))
-    Jb = adjoint(_inv(T_kb_b))
+    A_ab = adjoint(se3_inv(T_a_b))
+    Ja = -A_ab @ adjoint(se3_inv(T_ka_a))
+    Jb = adjoint(se3_inv(T_kb_b))
     J = Ja + Jb if same_keyframe else np.hstack([Ja, Jb])
     P = J @ np.asarray(P_keys, dtype=np.float64) @ J.T
     P = P + A_ab @ np.asarray(P_ta, np.float64) @ A_ab.T + np.asarray(P_tb, np.float64)
@@ -146,7 +139,7 @@ def relative_covariance(T_ka_a: np.ndarray, T_kb_b: np.ndarray, T_a_b: np.ndarra
 
 def relative_error(T_gt_a_b: np.ndarray, T_est_a_b: np.ndarray) -> np.ndarray:
     """(6,) ``Log(T_gt_a_b^-1 T_est_a_b)`` in [rotation, translation] order."""
-    return gtsam.Pose3.Logmap(gtsam.Pose3(_inv(np.asarray(T_gt_a_b, np.float64))
+    return gtsam.Pose3.Logmap(gtsam.Pose3(se3_inv(T_gt_a_b)
                                           @ np.asarray(T_est_a_b, np.float64)))
 
 
@@ -208,7 +201,7 @@ def nees_report(pairs: Sequence[RelativeCovariance], gt_t: np.ndarray, gt_T: np.
     t_out, values = [], []
     skipped = 0
     for p, A, B, ok in zip(pairs, Ga, Gb, ok_a & ok_b):
-        value = nees(relative_error(_inv(A) @ B, p.T_a_b), p.P) if ok else float("nan")
+        value = nees(relative_error(se3_inv(A) @ B, p.T_a_b), p.P) if ok else float("nan")
         if not math.isfinite(value):
             skipped += 1
             continue

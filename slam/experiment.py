@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from slam.errors import SlamError
+from slam.geometry import transform
 from slam.pipeline import PipelineConfig, RunResult, run_slam, with_scheme
 from uncertainty import weights as uweights
 
@@ -324,11 +325,6 @@ def _scheme_options(config: PipelineConfig, scheme: str) -> dict:
     return dict(with_scheme(config, scheme).frontend.scheme_options)
 
 
-def _aligned(points: np.ndarray, alignment: np.ndarray) -> np.ndarray:
-    S = np.asarray(alignment, dtype=np.float64)
-    return points @ S[:3, :3].T + S[:3, 3]
-
-
 def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConfig,
                 map_config, metrics: dict, sequence, gt, reference, tm):
     """Fuse, write and score one scheme's map into ``metrics``; returns the reference
@@ -362,7 +358,7 @@ def _map_scheme(out_dir: Path, scheme: str, res: RunResult, config: PipelineConf
             log.warning("%s: map not scored (%s)", scheme, exc)
             metrics["map_error"] = str(exc)
             return reference, build
-        metrics.update(mapping.map_metrics(_aligned(build.points.points, S), reference))
+        metrics.update(mapping.map_metrics(transform(S, build.points.points), reference))
         metrics["_map_alignment"] = S
     return reference, build
 
@@ -399,7 +395,7 @@ def _map_fusion(out_dir: Path, run_scheme: str, run: RunResult, alignment: np.nd
         pts = build.points
         if not len(pts):
             continue
-        xyz = _aligned(pts.points, alignment)
+        xyz = transform(alignment, pts.points)
         out["weightings"][name] = {"map_points": len(pts),
                                    **mapping.map_metrics(xyz, reference)}
         rc = mapping.map_risk_coverage(xyz, pts.variance, reference)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from slam.errors import SlamError
+from slam.geometry import transform
 
 log = logging.getLogger(__name__)
 
@@ -139,7 +140,7 @@ class RerunRecorder:
             fields.pop("valid", None)
             var, ok = observation_variance(scheme, fields, scheme_options)
             pts = np.asarray(prediction.points, dtype=np.float64)[v, u]
-            world = pts @ T[:3, :3].T + T[:3, 3]
+            world = transform(T, pts)
             if ok.any():
                 rec.log(f"{base}/points/weight", rr.Points3D(
                     world[ok], colors=_colormap(-np.log(var[ok]), "viridis"), radii=[0.004]))
