@@ -346,9 +346,8 @@ def main(argv=None) -> int:
 
 def _run(args, progress: Progress) -> int:
     from datasets.sequence import open_sequence
-    from slam.config import load_config
+    from slam.config import PipelineConfig, load_config
     from slam.experiment import compatible_schemes, run_comparison
-    from slam.pipeline import PipelineConfig
     from uncertainty.predictors import make_predictor
 
     resolution, schemes = check_options(args)  # before any file is touched

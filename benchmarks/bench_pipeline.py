@@ -28,8 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from datasets.tum import TumSequence, read_trajectory  # noqa: E402
+from slam.config import PipelineConfig, with_scheme  # noqa: E402
 from slam.evaluation import evaluate, restrict_to_span  # noqa: E402
-from slam.pipeline import PipelineConfig, run_slam, with_scheme  # noqa: E402
+from slam.pipeline import run_slam  # noqa: E402
 from uncertainty.predictors import make_predictor  # noqa: E402
 
 RPY = "tum/rgbd_dataset_freiburg1_rpy_first200"

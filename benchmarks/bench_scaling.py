@@ -118,9 +118,10 @@ def run_prefix(folder: str, frames: int, resize: tuple[int, int] | None = None, 
     RSS MiB] rows every ``sample_every`` frames.
     """
     from datasets.tum import TumSequence
+    from slam.config import PipelineConfig
     from slam.evaluation import evaluate
     from slam.frontend import Tracker
-    from slam.pipeline import PipelineConfig, run_slam
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     seq = TumSequence(folder, max_frames=frames, resize=resize)
@@ -362,7 +363,7 @@ def batch_seconds(replay: Replay, prefix: int, backend) -> tuple[float, int, int
 def backend_part(folder: Path, keyframes: int, loop_every: list[int], on_row=None) -> dict:
     """Part ``backend``: replayed graphs without loops and with loops every n-th keyframe."""
     from datasets.tum import TumSequence
-    from slam.pipeline import LoopConfig, PipelineConfig
+    from slam.config import LoopConfig, PipelineConfig
 
     seq = TumSequence(folder, max_frames=1)
     T_w_kf = keyframe_path(seq.groundtruth[1], keyframes)

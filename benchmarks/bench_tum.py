@@ -58,7 +58,8 @@ def _worker(method: str, sequence: str, max_frames, resolution, queue) -> None:
         seq = _open(sequence, max_frames, resolution)
         # Imports and model loading happen before the clock starts, for every method alike.
         if method.startswith("ours:"):
-            from slam.pipeline import PipelineConfig, run_slam, with_scheme
+            from slam.config import PipelineConfig, with_scheme
+            from slam.pipeline import run_slam
             from uncertainty.predictors import make_predictor
 
             _, predictor, scheme = method.split(":")

@@ -74,7 +74,7 @@ def _run(seq, predictor, config):
 
 
 def _configured(base, scheme: str, info_scale: float, frame_info_scale: float):
-    from slam.pipeline import with_scheme
+    from slam.config import with_scheme
 
     return with_scheme(dataclasses.replace(
         base, backend=dataclasses.replace(base.backend, info_scale=info_scale),
@@ -84,9 +84,9 @@ def _configured(base, scheme: str, info_scale: float, frame_info_scale: float):
 def main(argv=None) -> int:
     from scipy.stats import chi2
 
+    from slam.config import PipelineConfig
     from slam.covariance import fit_information_scale
     from slam.experiment import CachedPredictor
-    from slam.pipeline import PipelineConfig
     from uncertainty import weights
     from uncertainty.predictors import make_predictor
 

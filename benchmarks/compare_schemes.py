@@ -216,9 +216,8 @@ def main(argv=None) -> int:
 
 
 def run(args, *, command: str) -> int:
-    from slam.config import load_config
+    from slam.config import PipelineConfig, load_config
     from slam.experiment import run_comparison, scheme_fields
-    from slam.pipeline import PipelineConfig
 
     schemes = list(dict.fromkeys(s.strip() for s in args.schemes.split(",") if s.strip()))
     for s in schemes:

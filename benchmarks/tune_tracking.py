@@ -54,8 +54,9 @@ def open_spec(spec: str, cache: Path):
 
 
 def main(argv=None) -> int:
+    from slam.config import PipelineConfig, with_scheme
     from slam.evaluation import evaluate
-    from slam.pipeline import PipelineConfig, run_slam, with_scheme
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -1,4 +1,6 @@
-"""Configuration files for the pipeline: YAML/JSON mapped onto the frozen dataclasses.
+"""The pipeline's configuration: ``PipelineConfig`` and ``LoopConfig`` (one set of defaults;
+the frontend's and backend's sections are ``slam.frontend.FrontendConfig`` and
+``slam.backend.BackendConfig``), and configuration files mapped onto them.
 
 A file holds any subset of the ``PipelineConfig`` fields, nested by section::
 
@@ -20,20 +22,126 @@ form, so that ``run_tum.py --config DIR/config.yaml`` reproduces a run.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 import math
 import typing
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
 
-from slam.errors import ConfigError
-from slam.frontend import TrackingLevel
-from slam.pipeline import PipelineConfig
+from slam.backend import BackendConfig
+from slam.errors import (
+    ConfigError,
+    check_bool,
+    check_choice,
+    check_int,
+    check_real,
+    check_type,
+)
+from slam.frontend import FrontendConfig, TrackingLevel, check_levels
 
-# ConfigError lives in slam.errors (the config dataclasses raise it from __post_init__,
-# and slam.pipeline cannot import this module); re-exported here for existing callers.
-__all__ = ["ConfigError", "config_from_dict", "config_to_dict", "dump_config", "load_config"]
+__all__ = ["ConfigError", "LoopConfig", "PipelineConfig", "StampClock", "config_from_dict",
+           "config_to_dict", "dump_config", "load_config", "with_scheme"]
+
+
+class StampClock(enum.StrEnum):
+    """Values of ``PipelineConfig.stamp``: the clock that stamps a frame's pose."""
+
+    DEPTH = "depth"
+    RGB = "rgb"
+
+
+#: The names of ``StampClock`` (for messages and option lists).
+STAMP_CLOCKS: tuple[str, ...] = tuple(c.value for c in StampClock)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    enabled: bool = True
+    max_dist: float = 0.6  # metres between keyframe position estimates
+    max_angle_deg: float = 40.0
+    min_gap: int = 6  # keyframes between the pair
+    every: int = 2  # attempt a loop closure on every this-many-th new keyframe
+    max_candidates: int = 3  # nearest candidates scored by ORB matches per new keyframe
+    min_matches: int = 40  # ORB cross-checked matches (appearance test)
+    min_inlier_fraction: float = 0.5  # dense verification
+    max_rmse: float = 0.03  # metres, dense verification
+    # Alignment levels of the verification, independent of the tracker's (a deliberately
+    # coarse tracker still gets accurate loop edges).
+    levels: tuple[TrackingLevel, ...] = (
+        TrackingLevel(stride=8, max_dist=0.20, iterations=6),
+        TrackingLevel(stride=4, max_dist=0.08, iterations=4),
+        TrackingLevel(stride=4, max_dist=0.04, iterations=2),
+    )
+
+    def __post_init__(self) -> None:
+        check_bool(self, "enabled")
+        check_real(self, "max_dist", gt=0)
+        check_real(self, "max_angle_deg", gt=0, le=180)
+        check_int(self, "min_gap", ge=1)
+        check_int(self, "every", ge=1)
+        check_int(self, "max_candidates", ge=1)
+        check_int(self, "min_matches", ge=0)
+        check_real(self, "min_inlier_fraction", ge=0, le=1)
+        check_real(self, "max_rmse", gt=0)
+        check_levels(self, "levels")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
+    # information so loop edges are weighed against odometry sensibly.
+    # No second per-point robust kernel in the backend: the frontend's IRLS weights are
+    # already folded into each correspondence's sqrt_info, and re-robustifying them lets an
+    # odometry edge give way under loop-closure tension (end-point drift 0.34 m instead of
+    # 0.03 m in tests/slam/test_pipeline.py's there-and-back sequence).
+    # info_scale 0.034 and frame_info_scale 0.15 were fitted on the training data so that the
+    # pose covariances are calibrated (benchmarks/calibrate_covariance.py, results in
+    # benchmarks/tuning/covariance_calibration.md; the hand-set value was 0.01).
+    backend: BackendConfig = field(default_factory=lambda: BackendConfig(
+        info_scale=0.034, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
+    lost_sigma_trans: float = 0.05  # metres
+    track_memory: bool = False  # record the peak traced memory (slow; benchmarks only)
+    # Which clock stamps a frame's pose. The pointmap comes from the depth image, so its pose
+    # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
+    # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
+    stamp: StampClock = StampClock.DEPTH
+    prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
+    # Every frame's 6x6 pose covariance (slam.covariance): written incrementally from iSAM2's
+    # marginals, finally from the batch solution's; plus the relative-pose covariances of
+    # consecutive frames and of 1 s intervals (joint marginals) for the NEES evaluation.
+    covariances: bool = True
+    # Deflation of a non-keyframe's own tracking information in its covariance (None: the
+    # backend's info_scale). A separate block because consecutive frames tracked against
+    # one keyframe have strongly correlated errors that the independent-sum model cannot
+    # see; both scales are fitted on training data (benchmarks/calibrate_covariance.py).
+    frame_info_scale: float | None = 0.15
+
+    def __post_init__(self) -> None:
+        check_type(self, "frontend", FrontendConfig)
+        check_type(self, "backend", BackendConfig)
+        check_type(self, "loops", LoopConfig)
+        check_real(self, "lost_sigma_rot", gt=0)
+        check_real(self, "lost_sigma_trans", gt=0)
+        check_bool(self, "track_memory")
+        check_choice(self, "stamp", STAMP_CLOCKS)
+        object.__setattr__(self, "stamp", StampClock(self.stamp))
+        check_int(self, "prefetch", ge=0)
+        check_bool(self, "covariances")
+        if self.frame_info_scale is not None:
+            check_real(self, "frame_info_scale", gt=0)
+
+
+
+
+def with_scheme(config: PipelineConfig, scheme: str) -> PipelineConfig:
+    """A copy of ``config`` tracking with the weighting scheme ``scheme``."""
+    return replace(config, frontend=replace(config.frontend, scheme=scheme))
 
 
 def _build(cls, data, where: str):
@@ -89,7 +197,8 @@ def _coerce(value, hint, where: str):
         if hint is int and not (math.isfinite(value) and float(value) == int(value)):
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return hint(value)
-    if hint is str:
+    if hint is str or (isinstance(hint, type) and issubclass(hint, enum.Enum)):
+        # An enum field takes its value's string; the dataclass checks it against the names.
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         return value
@@ -136,6 +245,8 @@ def load_config(path: str | Path, base: PipelineConfig | None = None) -> Pipelin
 
 
 def _plain(value):
+    if isinstance(value, enum.Enum):
+        return value.value
     if dataclasses.is_dataclass(value):
         return {f.name: (dict(getattr(value, f.name)) if f.name == "scheme_options"
                          else _plain(getattr(value, f.name)))

@@ -32,9 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
+from slam.config import PipelineConfig, with_scheme
 from slam.errors import SlamError
 from slam.geometry import transform
-from slam.pipeline import PipelineConfig, RunResult, run_slam, with_scheme
+from slam.pipeline import RunResult, run_slam
 from uncertainty import weights as uweights
 
 log = logging.getLogger(__name__)

@@ -13,13 +13,14 @@ import logging
 import time
 import tracemalloc
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from datasets.frame import Frame
-from slam.backend import BackendConfig, PoseGraph
+from slam.backend import PoseGraph
+from slam.config import LoopConfig, PipelineConfig
 from slam.covariance import (
     CovarianceWriter,
     RelativeCovariance,
@@ -28,105 +29,15 @@ from slam.covariance import (
     interval_pairs,
     relative_covariance,
 )
-from slam.errors import SlamError, check_bool, check_choice, check_int, check_real, check_type
-from slam.frontend import (
-    FrontendConfig,
-    Keyframe,
-    Tracker,
-    TrackingLevel,
-    TrackResult,
-    check_levels,
-)
+from slam.errors import SlamError
+from slam.frontend import Keyframe, Tracker, TrackResult
 from slam.geometry import orthonormalize, pose_distance, se3_inv
 from slam.types import Constraint
 
 log = logging.getLogger(__name__)
 
-#: Values of ``PipelineConfig.stamp``: the clock that stamps a frame's pose.
-STAMP_CLOCKS: tuple[str, ...] = ("depth", "rgb")
-
-
-@dataclass(frozen=True)
-class LoopConfig:
-    enabled: bool = True
-    max_dist: float = 0.6  # metres between keyframe position estimates
-    max_angle_deg: float = 40.0
-    min_gap: int = 6  # keyframes between the pair
-    every: int = 2  # attempt a loop closure on every this-many-th new keyframe
-    max_candidates: int = 3  # nearest candidates scored by ORB matches per new keyframe
-    min_matches: int = 40  # ORB cross-checked matches (appearance test)
-    min_inlier_fraction: float = 0.5  # dense verification
-    max_rmse: float = 0.03  # metres, dense verification
-    # Alignment levels of the verification, independent of the tracker's (a deliberately
-    # coarse tracker still gets accurate loop edges).
-    levels: tuple[TrackingLevel, ...] = (
-        TrackingLevel(stride=8, max_dist=0.20, iterations=6),
-        TrackingLevel(stride=4, max_dist=0.08, iterations=4),
-        TrackingLevel(stride=4, max_dist=0.04, iterations=2),
-    )
-
-    def __post_init__(self) -> None:
-        check_bool(self, "enabled")
-        check_real(self, "max_dist", gt=0)
-        check_real(self, "max_angle_deg", gt=0, le=180)
-        check_int(self, "min_gap", ge=1)
-        check_int(self, "every", ge=1)
-        check_int(self, "max_candidates", ge=1)
-        check_int(self, "min_matches", ge=0)
-        check_real(self, "min_inlier_fraction", ge=0, le=1)
-        check_real(self, "max_rmse", gt=0)
-        check_levels(self, "levels")
-
-
 #: Intervals of the relative-pose NEES: consecutive frames, and 1 second.
 NEES_INTERVALS: dict[str, float | None] = {"frame": None, "1s": 1.0}
-
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    frontend: FrontendConfig = field(default_factory=FrontendConfig)
-    # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
-    # information so loop edges are weighed against odometry sensibly.
-    # No second per-point robust kernel in the backend: the frontend's IRLS weights are
-    # already folded into each correspondence's sqrt_info, and re-robustifying them lets an
-    # odometry edge give way under loop-closure tension (end-point drift 0.34 m instead of
-    # 0.03 m in tests/slam/test_pipeline.py's there-and-back sequence).
-    # info_scale 0.034 and frame_info_scale 0.15 were fitted on the training data so that the
-    # pose covariances are calibrated (benchmarks/calibrate_covariance.py, results in
-    # benchmarks/tuning/covariance_calibration.md; the hand-set value was 0.01).
-    backend: BackendConfig = field(default_factory=lambda: BackendConfig(
-        info_scale=0.034, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
-    loops: LoopConfig = field(default_factory=LoopConfig)
-    lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
-    lost_sigma_trans: float = 0.05  # metres
-    track_memory: bool = False  # record the peak traced memory (slow; benchmarks only)
-    # Which clock stamps a frame's pose. The pointmap comes from the depth image, so its pose
-    # is the depth camera's at the depth time stamp (TUM's depth runs up to ~20 ms off rgb,
-    # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
-    stamp: str = "depth"
-    prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
-    # Every frame's 6x6 pose covariance (slam.covariance): written incrementally from iSAM2's
-    # marginals, finally from the batch solution's; plus the relative-pose covariances of
-    # consecutive frames and of 1 s intervals (joint marginals) for the NEES evaluation.
-    covariances: bool = True
-    # Deflation of a non-keyframe's own tracking information in its covariance (None: the
-    # backend's info_scale). A separate block because consecutive frames tracked against
-    # one keyframe have strongly correlated errors that the independent-sum model cannot
-    # see; both scales are fitted on training data (benchmarks/calibrate_covariance.py).
-    frame_info_scale: float | None = 0.15
-
-    def __post_init__(self) -> None:
-        check_type(self, "frontend", FrontendConfig)
-        check_type(self, "backend", BackendConfig)
-        check_type(self, "loops", LoopConfig)
-        check_real(self, "lost_sigma_rot", gt=0)
-        check_real(self, "lost_sigma_trans", gt=0)
-        check_bool(self, "track_memory")
-        check_choice(self, "stamp", STAMP_CLOCKS)
-        check_int(self, "prefetch", ge=0)
-        check_bool(self, "covariances")
-        if self.frame_info_scale is not None:
-            check_real(self, "frame_info_scale", gt=0)
 
 
 @dataclass(frozen=True)
@@ -676,8 +587,3 @@ def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyfra
     event(frame, "loop", f"loop closure keyframe {new.kf_id} -> {k} "
                          f"({res.n_inliers} inliers, rmse {res.rmse * 100:.1f} cm)")
     return 1
-
-
-def with_scheme(config: PipelineConfig, scheme: str) -> PipelineConfig:
-    """A copy of ``config`` tracking with the weighting scheme ``scheme``."""
-    return replace(config, frontend=replace(config.frontend, scheme=scheme))

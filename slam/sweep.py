@@ -427,8 +427,7 @@ class SweepSpec:
 
     def pipeline_config(self):
         """The ``PipelineConfig`` with ``config`` applied (as ``run_tum.py --config``)."""
-        from slam.config import config_from_dict
-        from slam.pipeline import PipelineConfig
+        from slam.config import PipelineConfig, config_from_dict
 
         try:
             return config_from_dict(dict(self.config), base=PipelineConfig())

@@ -54,8 +54,7 @@ def _last_error_line(err: str) -> str:
 
 @pytest.fixture(scope="module")
 def base_config():
-    from slam.config import config_to_dict
-    from slam.pipeline import PipelineConfig
+    from slam.config import PipelineConfig, config_to_dict
 
     return config_to_dict(PipelineConfig())
 

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from slam.config import ConfigError, config_from_dict, load_config
+from slam.config import ConfigError, PipelineConfig, config_from_dict, load_config
 from slam.frontend import TrackingLevel
-from slam.pipeline import PipelineConfig
 
 
 def test_nested_sections_and_levels(tmp_path):
@@ -50,9 +49,8 @@ def test_missing_and_unparsable_files(tmp_path):
 def test_config_dump_round_trips_every_field(tmp_path):
     import dataclasses
 
-    from slam.config import config_to_dict, dump_config, load_config
+    from slam.config import PipelineConfig, config_to_dict, dump_config, load_config
     from slam.frontend import TrackingLevel
-    from slam.pipeline import PipelineConfig
 
     base = PipelineConfig()
     cfg = dataclasses.replace(

@@ -9,7 +9,14 @@ import pytest
 
 from slam import config as slam_config
 from slam.backend import FACTOR_KINDS, BackendConfig
-from slam.config import ConfigError, config_from_dict, load_config
+from slam.config import (
+    STAMP_CLOCKS,
+    ConfigError,
+    LoopConfig,
+    PipelineConfig,
+    config_from_dict,
+    load_config,
+)
 from slam.errors import ConfigError as ErrorsConfigError
 from slam.errors import ConfigNameError, SlamError
 from slam.frontend import (
@@ -19,7 +26,6 @@ from slam.frontend import (
     FrontendConfig,
     TrackingLevel,
 )
-from slam.pipeline import STAMP_CLOCKS, LoopConfig, PipelineConfig
 from uncertainty import weights as uweights
 from uncertainty.errors import UnknownNameError
 

@@ -148,7 +148,8 @@ def test_interval_pairs():
 def test_keyframe_covariances_are_gtsam_marginals_and_the_file_matches(tmp_path,
                                                                        synthetic_small):
     from datasets.tum import TumSequence
-    from slam.pipeline import PipelineConfig, run_slam
+    from slam.config import PipelineConfig
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     seq = TumSequence(synthetic_small, max_frames=20)
@@ -174,7 +175,8 @@ def test_keyframe_covariances_are_gtsam_marginals_and_the_file_matches(tmp_path,
 
 def test_no_covariance_file_or_cost_when_off(tmp_path, synthetic_small):
     from datasets.tum import TumSequence
-    from slam.pipeline import PipelineConfig, run_slam
+    from slam.config import PipelineConfig
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     seq = TumSequence(synthetic_small, max_frames=8)
@@ -188,8 +190,9 @@ def _nees_of_run(folder, info_scale, frame_info_scale):
     import dataclasses
 
     from datasets.tum import TumSequence
+    from slam.config import PipelineConfig
     from slam.covariance import nees_report
-    from slam.pipeline import PipelineConfig, run_slam
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     seq = TumSequence(folder)

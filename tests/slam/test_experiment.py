@@ -13,9 +13,10 @@ import pytest
 import slam.experiment as experiment
 from datasets.frame import Frame
 from datasets.tum import TumSequence
+from slam.config import PipelineConfig, with_scheme
 from slam.errors import SlamError
 from slam.experiment import CachedPredictor, run_comparison
-from slam.pipeline import PipelineConfig, run_slam, with_scheme
+from slam.pipeline import run_slam
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import make_predictor
 

@@ -59,10 +59,11 @@ def test_conf_and_uniform_variances_follow_the_schemes_weights():
 
 def test_fuse_keyframes_and_reference_agree_on_a_synthetic_run(synthetic_small):
     from datasets.tum import TumSequence
+    from slam.config import PipelineConfig
     from slam.evaluation import evaluate
     from slam.map_fusion import fuse_keyframes, pose_alignment, reference_map
     from slam.mapping import MapConfig, map_metrics
-    from slam.pipeline import PipelineConfig, run_slam
+    from slam.pipeline import run_slam
     from uncertainty.predictors import make_predictor
 
     seq = TumSequence(synthetic_small, max_frames=20)

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 
 from datasets.tum import TumSequence, read_trajectory
+from slam.config import LoopConfig, PipelineConfig
 from slam.evaluation import evaluate
 from slam.geometry import pose_distance, se3_inv
-from slam.pipeline import LoopConfig, PipelineConfig, run_slam
+from slam.pipeline import run_slam
 from uncertainty.predictors import make_predictor
 
 
@@ -198,7 +199,8 @@ def test_predictor_error_in_the_prefetch_thread_reaches_the_caller(synthetic_sma
 def test_sessions_in_lockstep_equal_per_scheme_runs(synthetic_small, tmp_path):
     """Several sessions stepping the same predictions give what run_slam gives per scheme,
     and each FrameResult matches the trajectory written as it goes."""
-    from slam.pipeline import Session, with_scheme
+    from slam.config import with_scheme
+    from slam.pipeline import Session
 
     seq = TumSequence(synthetic_small, max_frames=20)
     pred = make_predictor("sensor")

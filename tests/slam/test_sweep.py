@@ -57,8 +57,8 @@ def _spec(seqs, **extra) -> sweep.SweepSpec:
 def _in_process(folder: Path, out: Path) -> dict:
     """The reference: run_comparison here, on the frames run_tum.py would open."""
     from datasets import open_sequence
+    from slam.config import PipelineConfig
     from slam.experiment import run_comparison
-    from slam.pipeline import PipelineConfig
     from uncertainty.predictors import make_predictor
 
     sequence = open_sequence(folder, resize=(320, 240), undistort=True)

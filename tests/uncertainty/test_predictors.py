@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from datasets.tum import TumSequence
-from slam.geometry import unproject
 from uncertainty.errors import UnknownNameError
 from uncertainty.predictors import PredictorError, make_predictor
 from uncertainty.weights import sensor_covariance
@@ -15,7 +14,12 @@ from uncertainty.weights import sensor_covariance
 def test_sensor_predictor_unprojects_measured_depth(synthetic_small):
     frame = TumSequence(synthetic_small)[0]
     pred = make_predictor("sensor", covariance=True).predict(frame)
-    expected = unproject(frame.depth, frame.K)
+    # Pinhole back-projection written out: X = (u - cx) z / fx, Y = (v - cy) z / fy, Z = z.
+    H, W = frame.depth.shape
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    z = frame.depth.astype(np.float64)
+    K = frame.K
+    expected = np.stack([(uu - K[0, 2]) * z / K[0, 0], (vv - K[1, 2]) * z / K[1, 1], z], -1)
     np.testing.assert_allclose(pred.points[pred.valid], expected[pred.valid], rtol=1e-6)
     assert pred.valid.sum() > 0.5 * pred.valid.size
     assert not pred.valid[frame.depth == 0].any()
@@ -27,7 +31,7 @@ def test_sensor_predictor_unprojects_measured_depth(synthetic_small):
     assert make_predictor("sensor").predict(frame).cov is None  # off unless asked
 
 
-def _write_npz(folder, seq, n, with_niw=True, extra=None):
+def write_npz(folder, seq, n, with_niw=True, extra=None):
     folder.mkdir()
     sensor = make_predictor("sensor")
     for i in range(n):
@@ -46,24 +50,9 @@ def _write_npz(folder, seq, n, with_niw=True, extra=None):
         np.savez_compressed(folder / name, **arrays)
 
 
-def test_npz_predictions_drive_the_pipeline_with_niw_schemes(synthetic_small, tmp_path):
-    from slam.evaluation import evaluate
-    from slam.pipeline import PipelineConfig, run_slam, with_scheme
-
-    seq = TumSequence(synthetic_small, max_frames=12)
-    _write_npz(tmp_path / "pred", seq, 12)
-    pred = make_predictor("npz", folder=tmp_path / "pred")
-    first = pred.predict(seq[0])
-    assert first.has_niw and first.conf is not None and first.source == "npz"
-    for scheme in ("niw_full", "niw_epi", "student_t", "conf"):
-        res = run_slam(seq, pred, with_scheme(PipelineConfig(), scheme))
-        m = evaluate(res.timestamps, res.T_w_c, *seq.groundtruth)
-        assert m.ate_rmse < 0.03, (scheme, m.ate_rmse)
-
-
 def test_npz_errors_name_the_file_and_the_rule(synthetic_small, tmp_path):
     seq = TumSequence(synthetic_small, max_frames=2)
-    _write_npz(tmp_path / "bad", seq, 2, extra={"kapa": np.zeros((240, 320), np.float32)})
+    write_npz(tmp_path / "bad", seq, 2, extra={"kapa": np.zeros((240, 320), np.float32)})
     with pytest.raises(PredictorError, match=r"unknown keys \['kapa'\]"):
         make_predictor("npz", folder=tmp_path / "bad").predict(seq[0])
     with pytest.raises(PredictorError, match="no file for frame 4 .*frame_000004.npz"):
