@@ -41,6 +41,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 from scipy.special import gammaln
@@ -56,6 +57,11 @@ SYM3_ORDER: tuple[tuple[int, int], ...] = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2
 VARIANTS: tuple[str, ...] = ("paper", "public_code")
 #: Scalar readouts (traces) of a decomposition.
 READOUTS: tuple[str, ...] = ("aleatoric", "epistemic", "total")
+#: Default floors of ``params_from_raw`` (and of ``uncertainty.torch_dist``): they keep the
+#: validity rules below strict when softplus underflows to 0.
+KAPPA_EPS = 1e-6  # public code
+DIAG_EPS = 1e-6  # metres, diagonal of L
+NU_EPS = 1e-6  # floor of nu - (d + 1)
 
 
 def softplus(x: np.ndarray) -> np.ndarray:
@@ -133,9 +139,9 @@ def scale_matrix(L: np.ndarray) -> np.ndarray:
 
 def params_from_raw(
     raw: np.ndarray,
-    kappa_eps: float = 1e-6,
-    diag_eps: float = 1e-6,
-    nu_eps: float = 1e-6,
+    kappa_eps: float = KAPPA_EPS,
+    diag_eps: float = DIAG_EPS,
+    nu_eps: float = NU_EPS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Map raw head outputs to valid NIW parameters (TRUST3R.md section 2).
 
@@ -174,24 +180,119 @@ def params_from_raw(
     return kappa, nu, L
 
 
-def _first_bad(field: str, rule: str, bad: np.ndarray, values: np.ndarray) -> None:
+# --------------------------------------------------------------------------- validity
+
+# The one statement of when (kappa, nu, L) are valid NIW parameters (d = 3). ``validate``,
+# ``valid_mask``, ``uncertainty.prediction.value_violations`` (npz files) and
+# ``uncertainty.weights`` (per-pair masks) all evaluate these rules through ``violations``.
+#: kappa > KAPPA_MIN: Var[mu] = E[Sigma] / kappa must be finite.
+KAPPA_MIN = 0.0
+#: nu > NU_MIN = d + 1: E[Sigma] = Psi / (nu - d - 1) must exist (TRUST3R.md section 2).
+NU_MIN = float(D + 1)
+#: Field names of the NIW parameters, in the order the rules are checked.
+NIW_FIELDS: tuple[str, ...] = ("kappa", "nu", "L")
+#: The rules of each field, in the order checked; ``violations`` returns them in this order.
+RULES: dict[str, tuple[str, ...]] = {
+    "kappa": ("must be finite", f"must be > {KAPPA_MIN:g}"),
+    "nu": ("must be finite", f"must be > d + 1 = {NU_MIN:g}"),
+    "L": ("must be finite", "must be lower triangular (entries 01, 02, 12 zero)",
+          "diagonal must be > 0"),
+}
+# Flat (row-major 3x3) indices of L's lower-or-diagonal entries.
+_L_LOWER = (0, 3, 4, 6, 7, 8)
+
+
+class Violation(NamedTuple):
+    """One rule of one field, evaluated per point.
+
+    Attributes:
+        bad: (*,) bool, the points that break ``rule`` (a rule after "must be finite" is
+            evaluated on finite points only, so a point breaks at most one of them first).
+        rule: the rule as text, e.g. "must be > d + 1 = 4" (``RULES``).
+        values: the entries the rule reads, (*,) float64 for kappa and nu, (*, 9) float64
+            for L (its row-major entries).
+    """
+
+    bad: np.ndarray
+    rule: str
+    values: np.ndarray
+
+
+def violations(name: str, value: np.ndarray, *, upper_rel_tol: float = 0.0) -> list[Violation]:
+    """The per-point rules of the NIW field ``name`` ("kappa", "nu" or "L"), in ``RULES`` order.
+
+    Args:
+        name: one of ``NIW_FIELDS``; anything else raises ``UnknownNameError``.
+        value: kappa or nu, (*,) any real dtype; L as its component rows ``matrix_rows(L)``,
+            (9, *) (the layout ``uncertainty.weights`` computes in; ``validate`` converts).
+        upper_rel_tol: L's strictly upper entries must be within ``upper_rel_tol`` times
+            the point's largest |lower entry| of 0; the default 0 demands exact zeros
+            (float32 files use a small tolerance, ``uncertainty.prediction``).
+
+    Returns:
+        One ``Violation`` per rule: finite; kappa > ``KAPPA_MIN``; nu > ``NU_MIN``; L lower
+        triangular with a positive diagonal.
+
+    Example:
+        >>> [v.bad.tolist() for v in violations("nu", np.array([5.0, 4.0, np.nan]))]
+        [[False, False, True], [False, True, False]]
+    """
+    if name not in RULES:
+        raise UnknownNameError("NIW field", name, NIW_FIELDS)
+    v = np.asarray(value, dtype=np.float64)
+    rules = RULES[name]
+    with np.errstate(invalid="ignore", over="ignore"):
+        if name != "L":
+            finite = np.isfinite(v)
+            low = KAPPA_MIN if name == "kappa" else NU_MIN
+            return [Violation(~finite, rules[0], v), Violation(finite & ~(v > low), rules[1], v)]
+        if v.ndim < 1 or v.shape[0] != 9:
+            raise UncertaintyError(f"NIW L: expected component rows (9, *), got {v.shape}")
+        # Row-wise operations on contiguous component rows: reductions over the short
+        # leading axis are an order of magnitude slower (weights checks every pair).
+        finite = np.isfinite(v[0])
+        for k in range(1, 9):
+            finite &= np.isfinite(v[k])
+        if upper_rel_tol == 0:
+            upper_ok = (v[1] == 0) & (v[2] == 0) & (v[5] == 0)
+            upper_rule = rules[1]
+        else:
+            scale = np.abs(v[0])
+            for k in _L_LOWER[1:]:
+                np.maximum(scale, np.abs(v[k]), out=scale)
+            scale *= upper_rel_tol
+            upper_ok = (np.abs(v[1]) <= scale) & (np.abs(v[2]) <= scale) & (np.abs(v[5]) <= scale)
+            upper_rule = rules[1][:-1] + f", within {upper_rel_tol:g} relative)"
+        diag_ok = (v[0] > 0) & (v[4] > 0) & (v[8] > 0)
+        entries = np.moveaxis(v, 0, -1)  # a view: the message shows the point's whole L
+        return [
+            Violation(~finite, rules[0], entries),
+            Violation(finite & ~upper_ok, upper_rule, entries),
+            Violation(finite & ~diag_ok, rules[2], entries),
+        ]
+
+
+def _raise_first(name: str, violation: Violation) -> None:
+    bad = violation.bad
     if not np.any(bad):
         return
-    idx = tuple(int(i) for i in np.argwhere(bad)[0])
-    count = int(np.count_nonzero(bad))
+    idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else ()
+    at = violation.values[idx]
+    shown = repr(float(at)) if np.ndim(at) == 0 else repr([float(x) for x in at])
     raise UncertaintyError(
-        f"NIW {field}: {rule}; {count} of {bad.size} entries violate it, "
-        f"first at index {idx}: {float(values[idx])!r}"
+        f"NIW {name}: {violation.rule}; {int(np.count_nonzero(bad))} of {bad.size} entries "
+        f"violate it, first at index {idx}: {shown}"
     )
 
 
 def validate(kappa: np.ndarray, nu: np.ndarray, L: np.ndarray) -> None:
     """Raise ``UncertaintyError`` unless (kappa, nu, L) are valid NIW parameters (d = 3).
 
-    Rules: ``kappa`` (*,), ``nu`` (*,) and ``L`` (*, 3, 3) share the batch shape; every
-    entry is finite; kappa > 0; nu > d + 1 = 4 (so E[Sigma] exists); L is lower triangular
-    (entries above the diagonal exactly 0) with a positive diagonal. The message names the
-    field, the rule, how many entries break it and the first bad value.
+    Rules (``RULES``, evaluated by ``violations``): ``kappa`` (*,), ``nu`` (*,) and ``L``
+    (*, 3, 3) share the batch shape; every entry is finite; kappa > 0; nu > d + 1 = 4 (so
+    E[Sigma] exists); L is lower triangular (entries above the diagonal exactly 0) with a
+    positive diagonal. The message names the field, the rule, how many entries (points)
+    break it and the first bad one's index and value(s).
     """
     kappa, nu, L = (np.asarray(a, dtype=np.float64) for a in (kappa, nu, L))
     if L.ndim < 2 or L.shape[-2:] != (3, 3):
@@ -203,30 +304,18 @@ def validate(kappa: np.ndarray, nu: np.ndarray, L: np.ndarray) -> None:
                 f"NIW {name}: expected shape {batch} (the batch shape of L {L.shape}), "
                 f"got {arr.shape}"
             )
-    for name, arr in (("kappa", kappa), ("nu", nu), ("L", L)):
-        _first_bad(name, "must be finite", ~np.isfinite(arr), arr)
-    _first_bad("kappa", "must be > 0", ~(kappa > 0), kappa)
-    _first_bad("nu", f"must be > d + 1 = {D + 1}", ~(nu > D + 1), nu)
-    l9 = np.moveaxis(matrix_rows(L), 0, -1)
-    upper, diag = l9[..., [1, 2, 5]], l9[..., [0, 4, 8]]
-    _first_bad("L", "must be lower triangular (entries 01, 02, 12 zero)", upper != 0, upper)
-    _first_bad("L", "diagonal must be > 0", ~(diag > 0), diag)
+    for name, arr in (("kappa", kappa), ("nu", nu), ("L", matrix_rows(L))):
+        for violation in violations(name, arr):
+            _raise_first(name, violation)
 
 
 def valid_mask(kappa: np.ndarray, nu: np.ndarray, L: np.ndarray) -> np.ndarray:
     """(*,) bool: True where ``validate``'s per-entry rules hold (shapes must already agree)."""
-    kappa, nu = np.asarray(kappa, dtype=np.float64), np.asarray(nu, dtype=np.float64)
-    return _valid_rows(kappa, nu, matrix_rows(L))
-
-
-def _valid_rows(kappa: np.ndarray, nu: np.ndarray, l9: np.ndarray) -> np.ndarray:
-    """``valid_mask`` from float64 kappa, nu and ``matrix_rows(L)``."""
-    with np.errstate(invalid="ignore", over="ignore"):
-        # A sum is finite iff every term is (barring overflow of huge values: rejected too).
-        total = kappa + nu + l9[0] + l9[3] + l9[4] + l9[6] + l9[7] + l9[8]
-        ok = np.isfinite(total) & (kappa > 0) & (nu > D + 1)
-        ok &= (l9[0] > 0) & (l9[4] > 0) & (l9[8] > 0)
-        ok &= (l9[1] == 0) & (l9[2] == 0) & (l9[5] == 0)
+    l9 = matrix_rows(L)
+    ok = np.ones(l9.shape[1:], dtype=bool)
+    for name, value in (("kappa", kappa), ("nu", nu), ("L", l9)):
+        for violation in violations(name, value):
+            ok &= ~violation.bad
     return ok
 
 

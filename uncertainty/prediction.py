@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from uncertainty import niw
 from uncertainty.errors import UncertaintyError
 
 #: Per-pixel fields that ``Prediction.sample`` can gather, with their trailing shapes.
@@ -25,11 +26,9 @@ POINT_FIELDS: dict[str, tuple[int, ...]] = {
 
 
 #: Relative tolerance of the structural rules of ``value_violations``: L's upper triangle
-#: must be 0 and cov symmetric to within this fraction of the pixel's largest entry.
+#: must be 0 and cov symmetric to within this fraction of the pixel's largest entry (float32
+#: files written elsewhere carry rounding noise there).
 STRUCTURE_REL_TOL = 1e-6
-_UPPER = ([0, 0, 1], [1, 2, 2])
-_LOWER = ([0, 1, 1, 2, 2, 2], [0, 0, 1, 0, 1, 2])
-_DIAG = ([0, 1, 2], [0, 1, 2])
 
 
 def value_violations(name: str, value: np.ndarray) -> list[tuple[np.ndarray, str]]:
@@ -37,39 +36,34 @@ def value_violations(name: str, value: np.ndarray) -> list[tuple[np.ndarray, str
 
     ``value`` has the field's full shape ((H, W) + ``POINT_FIELDS[name]``). Returns
     ``[(bad, what), ...]``: ``bad`` (H, W) bool marks the pixels that break one rule and
-    ``what`` states it for an error message ("nu <= 4 (must be > 4)"). Rules: every entry
-    finite; points z > 0; conf >= 1; kappa > 0; nu > 4; L lower triangular (upper entries
-    0 within ``STRUCTURE_REL_TOL`` of the pixel's largest lower entry) with a positive
-    diagonal; var > 0; cov symmetric within ``STRUCTURE_REL_TOL``. Callers restrict ``bad``
-    to the pixels they use (e.g. ``valid``); a rule is evaluated on finite pixels only.
+    ``what`` states field and rule for an error message ("nu must be > d + 1 = 4"). Rules:
+    every entry finite; points z > 0; conf >= 1; var > 0; cov symmetric within
+    ``STRUCTURE_REL_TOL``; kappa, nu and L follow the NIW rules of ``uncertainty.niw``
+    (``niw.RULES``: kappa > 0, nu > 4, L lower triangular, here within
+    ``STRUCTURE_REL_TOL`` of the pixel's largest lower entry, with a positive diagonal).
+    Callers restrict ``bad`` to the pixels they use (e.g. ``valid``); a rule after
+    finiteness is evaluated on finite pixels only.
     """
     v = np.asarray(value)
+    if name in niw.NIW_FIELDS:
+        rows = niw.matrix_rows(v) if name == "L" else v
+        return [(viol.bad, f"{name} {viol.rule}")
+                for viol in niw.violations(name, rows, upper_rel_tol=STRUCTURE_REL_TOL)]
     tail = POINT_FIELDS[name]
     finite = np.isfinite(v).all(axis=tuple(range(2, 2 + len(tail)))) if tail else np.isfinite(v)
-    rules = [(~finite, f"non-finite {name} (must be finite)")]
+    rules = [(~finite, f"{name} must be finite")]
     with np.errstate(invalid="ignore", over="ignore"):
         if name == "points":
-            rules.append((finite & ~(v[..., 2] > 0), "points z <= 0 (must be > 0)"))
+            rules.append((finite & ~(v[..., 2] > 0), "points z must be > 0"))
         elif name == "conf":
-            rules.append((finite & ~(v >= 1), "conf < 1 (must be >= 1)"))
-        elif name in ("kappa", "var"):
-            rules.append((finite & ~(v > 0), f"{name} <= 0 (must be > 0)"))
-        elif name == "nu":
-            rules.append((finite & ~(v > 4), "nu <= 4 (must be > 4)"))
-        elif name == "L":
-            scale = np.abs(v[..., _LOWER[0], _LOWER[1]]).max(axis=-1)
-            upper = np.abs(v[..., _UPPER[0], _UPPER[1]]).max(axis=-1)
-            rules.append((finite & ~(upper <= STRUCTURE_REL_TOL * scale),
-                          f"non-zero upper-triangle entries (L must be lower triangular, "
-                          f"within {STRUCTURE_REL_TOL:g} relative)"))
-            rules.append((finite & ~(v[..., _DIAG[0], _DIAG[1]] > 0).all(axis=-1),
-                          "L diagonal <= 0 (must be > 0)"))
+            rules.append((finite & ~(v >= 1), "conf must be >= 1"))
+        elif name == "var":
+            rules.append((finite & ~(v > 0), "var must be > 0"))
         elif name == "cov":
             scale = np.abs(v).max(axis=(-2, -1))
             asym = np.abs(v - np.swapaxes(v, -1, -2)).max(axis=(-2, -1))
             rules.append((finite & ~(asym <= STRUCTURE_REL_TOL * scale),
-                          f"asymmetric cov (must be symmetric within {STRUCTURE_REL_TOL:g} "
-                          f"relative)"))
+                          f"cov must be symmetric (within {STRUCTURE_REL_TOL:g} relative)"))
     return rules
 
 

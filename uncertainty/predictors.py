@@ -127,8 +127,9 @@ class NpzPredictor:
 
     Unknown keys are rejected so a misspelt field is not silently ignored. Shapes, dtypes
     and values are checked on load (``predict``): at every valid pixel the points are finite
-    with z > 0, conf >= 1, kappa > 0, nu > 4, L lower triangular with a positive diagonal,
-    var > 0, cov symmetric, all finite (``uncertainty.prediction.value_violations``);
+    with z > 0, conf >= 1, var > 0, cov symmetric, the NIW fields valid (``uncertainty.niw.RULES``:
+    kappa > 0, nu > 4, L lower triangular with a positive diagonal), all finite
+    (``uncertainty.prediction.value_violations``);
     values at invalid pixels are not read.
     """
 
@@ -238,7 +239,7 @@ class NpzPredictor:
             if count:
                 raise PredictorError(
                     f"{where}: {name!r}: {count} valid pixel{'s' if count != 1 else ''} "
-                    f"with {what}"
+                    f"break{'' if count != 1 else 's'} the rule: {what}"
                 )
 
 

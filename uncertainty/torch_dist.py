@@ -42,17 +42,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from uncertainty import niw as _niw
 from uncertainty.errors import UncertaintyError, UnknownNameError
 
-D = 3
-#: Names of the 8 NIW raw channels, in order (identical to ``uncertainty.niw.RAW_CHANNELS``).
-NIW_RAW_CHANNELS: tuple[str, ...] = ("kappa", "nu", "l00", "l11", "l22", "l10", "l20", "l21")
+D = _niw.D
+#: Names of the 8 NIW raw channels, in order (``uncertainty.niw.RAW_CHANNELS``).
+NIW_RAW_CHANNELS: tuple[str, ...] = _niw.RAW_CHANNELS
 #: Names of the 4 NIG raw channels, in order (identical to ``uncertainty.nig.RAW_CHANNELS``).
 NIG_RAW_CHANNELS: tuple[str, ...] = ("gamma", "v", "alpha", "beta")
-#: Floors of the constrained parameters; the numpy twins use the same defaults.
-KAPPA_EPS = 1e-6  # public code
-DIAG_EPS = 1e-6  # metres, diagonal of L
-NU_EPS = 1e-6  # floor of nu - (d + 1): softplus underflows to 0 for raw << 0
+#: Floors of the constrained NIW parameters: the numpy twin's (``uncertainty.niw``).
+KAPPA_EPS = _niw.KAPPA_EPS
+DIAG_EPS = _niw.DIAG_EPS  # metres, diagonal of L
+NU_EPS = _niw.NU_EPS  # floor of nu - (d + 1): softplus underflows to 0 for raw << 0
 NIG_EPS = 1e-6
 MIN_VAR = 1e-8  # m^2, heteroscedastic variance floor
 #: log-variances below this are clamped: exp(-log_var) overflows float32 near -88.
@@ -73,10 +74,10 @@ class Variant(str, Enum):
     PUBLIC_CODE = "public_code"
 
 
-#: Valid variant names (identical to ``uncertainty.niw.VARIANTS``).
+#: Valid variant names (``uncertainty.niw.VARIANTS``, in the same order).
 VARIANTS: tuple[str, ...] = tuple(v.value for v in Variant)
-#: Scalar readouts (traces) of a decomposition (identical to ``uncertainty.niw.READOUTS``).
-READOUTS: tuple[str, ...] = ("aleatoric", "epistemic", "total")
+#: Scalar readouts (traces) of a decomposition (``uncertainty.niw.READOUTS``).
+READOUTS: tuple[str, ...] = _niw.READOUTS
 
 
 def resolve_variant(variant: str | Variant) -> Variant:

@@ -773,18 +773,15 @@ def _rows_ok(name: str, v: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", over="ignore"):
         if name == "valid":
             return v
-        if name in ("conf", "kappa", "var"):
+        if name in niw.NIW_FIELDS:  # kappa, nu (N,) and L rows (9, N): the NIW rules
+            ok = np.ones(v.shape[-1], dtype=bool)
+            for violation in niw.violations(name, v):
+                ok &= ~violation.bad
+            return ok
+        if name in ("conf", "var"):
             return np.isfinite(v) & (v > 0)
-        if name == "nu":
-            return np.isfinite(v) & (v > niw.D + 1)
         if name == "points":
             return np.isfinite(v[0] + v[1] + v[2])
-        if name == "L":
-            return (
-                np.isfinite(v[0] + v[3] + v[4] + v[6] + v[7] + v[8])
-                & (v[0] > 0) & (v[4] > 0) & (v[8] > 0)
-                & (v[1] == 0) & (v[2] == 0) & (v[5] == 0)
-            )
         if name == "cov":
             tol = 1e-9 * (np.abs(v[0]) + np.abs(v[4]) + np.abs(v[8]))
             sym = (
@@ -823,8 +820,9 @@ def _gather(pred: Mapping, which: str, names) -> tuple[dict[str, np.ndarray], in
 def validity_mask(pred: Mapping, fields=None) -> np.ndarray:
     """(N,) bool: the ``valid`` flag (if present) and per-point domain checks of ``fields``.
 
-    Checks: every field finite; conf, kappa, var > 0; nu > 4; L lower triangular with a
-    positive diagonal; cov symmetric (to 1e-9 relative) positive definite. ``fields``
+    Checks: every field finite; conf, var > 0; kappa, nu and L by the NIW rules of
+    ``uncertainty.niw.RULES`` (kappa > 0, nu > 4, L lower triangular with a positive
+    diagonal); cov symmetric (to 1e-9 relative) positive definite. ``fields``
     defaults to every known field present in ``pred``.
     """
     names = [k for k in FIELD_SHAPES if k in pred] if fields is None else list(fields)

@@ -104,6 +104,33 @@ def test_valid_mask_agrees_with_validate():
     np.testing.assert_array_equal(niw.valid_mask(kappa, nu, L), [1, 0, 0, 0, 0, 1])
 
 
+def test_violations_states_each_rule_once_in_order():
+    kappa = np.array([1.0, 0.0, -2.0, np.nan, 1e-300])
+    assert [v.rule for v in niw.violations("kappa", kappa)] == list(niw.RULES["kappa"])
+    finite, positive = niw.violations("kappa", kappa)
+    np.testing.assert_array_equal(finite.bad, [0, 0, 0, 1, 0])
+    np.testing.assert_array_equal(positive.bad, [0, 1, 1, 0, 0])  # nan only breaks finite
+    nu = np.array([4.0, np.nextafter(4.0, 5.0), 3.0, np.inf])
+    np.testing.assert_array_equal(niw.violations("nu", nu)[1].bad, [1, 0, 1, 0])
+    assert niw.NU_MIN == niw.D + 1 and niw.KAPPA_MIN == 0.0
+    with pytest.raises(UnknownNameError, match="kappa"):
+        niw.violations("Psi", kappa)
+
+
+def test_violations_upper_tolerance_is_relative_to_the_largest_lower_entry():
+    L = np.tile(np.diag([2.0, 1.0, 0.5]), (3, 1, 1))
+    L[1, 0, 2] = 1e-7 * 2.0 * 0.9  # inside 1e-7 of max |lower| = 2
+    L[2, 0, 2] = 1e-7 * 2.0 * 1.1  # outside
+    rows = niw.matrix_rows(L)
+    exact = niw.violations("L", rows)[1]
+    loose = niw.violations("L", rows, upper_rel_tol=1e-7)[1]
+    np.testing.assert_array_equal(exact.bad, [0, 1, 1])
+    np.testing.assert_array_equal(loose.bad, [0, 0, 1])
+    assert "within 1e-07 relative" in loose.rule and exact.rule == niw.RULES["L"][1]
+    with pytest.raises(UncertaintyError, match=r"component rows \(9, \*\)"):
+        niw.violations("L", L)  # (*, 3, 3) instead of matrix_rows(L)
+
+
 # --------------------------------------------------------------------------- Student-t
 
 

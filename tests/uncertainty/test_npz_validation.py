@@ -98,7 +98,8 @@ def test_the_message_has_the_documented_form(tmp_path):
     with pytest.raises(PredictorError) as info:
         _load(folder)
     assert str(info.value) == (
-        f"npz predictor: {path}: 'nu': 12 valid pixels with nu <= 4 (must be > 4)")
+        f"npz predictor: {path}: 'nu': 12 valid pixels break the rule: "
+        f"nu must be > d + 1 = 4")
 
 
 def _set(key, component=None):
@@ -120,25 +121,26 @@ def _add(key, component):
 
 _BELOW = st.floats(-10.0, 0.0)
 _NONFINITE = st.sampled_from([np.nan, np.inf, -np.inf])
-_UPPER_RULE = r"non-zero upper-triangle entries \(L must be lower triangular"
+_UPPER_RULE = r"L must be lower triangular \(entries 01, 02, 12 zero, within 1e-06 relative\)"
 #: key, how to corrupt a pixel, the bad values, the rule the message states.
 BAD_VALUES = [
-    ("points", _set("points", (0,)), _NONFINITE, r"non-finite points \(must be finite\)"),
-    ("points", _set("points", (2,)), _BELOW, r"points z <= 0 \(must be > 0\)"),
-    ("conf", _set("conf"), st.floats(-10.0, 0.999), r"conf < 1 \(must be >= 1\)"),
-    ("conf", _set("conf"), _NONFINITE, r"non-finite conf \(must be finite\)"),
-    ("kappa", _set("kappa"), _BELOW, r"kappa <= 0 \(must be > 0\)"),
-    ("kappa", _set("kappa"), _NONFINITE, r"non-finite kappa"),
-    ("nu", _set("nu"), st.floats(-10.0, 4.0), r"nu <= 4 \(must be > 4\)"),
-    ("nu", _set("nu"), _NONFINITE, r"non-finite nu"),
+    ("points", _set("points", (0,)), _NONFINITE, r"points must be finite"),
+    ("points", _set("points", (2,)), _BELOW, r"points z must be > 0"),
+    ("conf", _set("conf"), st.floats(-10.0, 0.999), r"conf must be >= 1"),
+    ("conf", _set("conf"), _NONFINITE, r"conf must be finite"),
+    ("kappa", _set("kappa"), _BELOW, r"kappa must be > 0"),
+    ("kappa", _set("kappa"), _NONFINITE, r"kappa must be finite"),
+    ("nu", _set("nu"), st.floats(-10.0, 4.0), r"nu must be > d \+ 1 = 4"),
+    ("nu", _set("nu"), _NONFINITE, r"nu must be finite"),
     ("L", _set("L", (0, 1)), st.floats(1e-4, 1.0), _UPPER_RULE),
     ("L", _set("L", (1, 2)), st.floats(-1.0, -1e-4), _UPPER_RULE),
-    ("L", _set("L", (1, 1)), st.floats(-1.0, 0.0), r"L diagonal <= 0 \(must be > 0\)"),
-    ("L", _set("L", (2, 0)), _NONFINITE, r"non-finite L"),
-    ("var", _set("var"), _BELOW, r"var <= 0 \(must be > 0\)"),
-    ("var", _set("var"), _NONFINITE, r"non-finite var"),
-    ("cov", _add("cov", (0, 1)), st.floats(1e-4, 1.0), r"asymmetric cov \(must be symmetric"),
-    ("cov", _set("cov", (2, 2)), _NONFINITE, r"non-finite cov"),
+    ("L", _set("L", (1, 1)), st.floats(-1.0, 0.0), r"L diagonal must be > 0"),
+    ("L", _set("L", (2, 0)), _NONFINITE, r"L must be finite"),
+    ("var", _set("var"), _BELOW, r"var must be > 0"),
+    ("var", _set("var"), _NONFINITE, r"var must be finite"),
+    ("cov", _add("cov", (0, 1)), st.floats(1e-4, 1.0),
+     r"cov must be symmetric \(within 1e-06 relative\)"),
+    ("cov", _set("cov", (2, 2)), _NONFINITE, r"cov must be finite"),
 ]
 
 
@@ -154,7 +156,7 @@ def test_a_bad_value_at_valid_pixels_names_file_key_rule_and_count(
     corrupt(arrays, sorted(pixels), value)
     folder, path = _write(tmp_path, arrays)
     n = len(pixels)
-    _raises(folder, path, key, rf"^.*: {n} valid pixels? with {rule}")
+    _raises(folder, path, key, rf"^.*: {n} valid pixels? breaks? the rule: {rule}$")
 
 
 @pytest.mark.parametrize("key, corrupt, values, rule", BAD_VALUES,
@@ -183,7 +185,7 @@ def test_without_valid_the_default_validity_decides_which_pixels_are_checked(tmp
     assert not pred.valid[0, :3].any() and not pred.valid[1, :2].any()
     arrays["nu"][2, 5] = 4.0  # a valid-by-default pixel
     _write(tmp_path, arrays)
-    _raises(folder, path, "nu", r": 1 valid pixel with nu <= 4")
+    _raises(folder, path, "nu", r": 1 valid pixel breaks the rule: nu must be > d \+ 1 = 4$")
 
 
 #: key, a wrong array, what the message says.

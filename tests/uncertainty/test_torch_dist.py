@@ -52,6 +52,22 @@ def test_niw_params_match_numpy_and_satisfy_constraints():
     np.testing.assert_allclose(p.psi.numpy(), niw.scale_matrix(L), rtol=1e-12, atol=1e-14)
 
 
+def test_niw_params_of_extreme_raw_pass_the_one_numpy_validity_definition():
+    """The torch parameterisation lands inside ``niw.RULES`` even at float32 extremes, and
+    shares the numpy twin's channel order, floors and names."""
+    p = td.niw_params_from_raw(_extreme_raw(8))
+    kappa, nu, L = (t.double().numpy() for t in (p.kappa, p.nu, p.L))
+    niw.validate(kappa, nu, L)
+    assert niw.valid_mask(kappa, nu, L).all()
+    assert td.NIW_RAW_CHANNELS == niw.RAW_CHANNELS and td.D == niw.D
+    assert (td.KAPPA_EPS, td.DIAG_EPS, td.NU_EPS) == (niw.KAPPA_EPS, niw.DIAG_EPS, niw.NU_EPS)
+    assert td.VARIANTS == niw.VARIANTS and td.READOUTS == niw.READOUTS
+    # nu_eps = 0 lets softplus underflow onto the boundary nu = d + 1: the rule rejects it.
+    q = td.niw_params_from_raw(torch.full((1, 8), -1e3), nu_eps=0.0)
+    with pytest.raises(UncertaintyError, match=r"NIW nu: must be > d \+ 1 = 4"):
+        niw.validate(q.kappa.double().numpy(), q.nu.double().numpy(), q.L.double().numpy())
+
+
 def test_niw_params_at_raw_zero():
     p = td.niw_params_from_raw(torch.zeros(8, dtype=F64))
     log2 = np.log(2.0)
