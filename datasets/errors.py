@@ -4,7 +4,7 @@
 ``datasets`` is the lowest layer and every room may import it without cycles). Each room
 has one subclass: ``DatasetError`` here, ``UncertaintyError`` in ``uncertainty.errors``,
 ``SlamError`` in ``slam.errors``. The CLIs catch ``Trust3RError``, print one line and
-exit 1; any other exception keeps its traceback.
+exit 1 (``datasets.cli.run_cli``); any other exception keeps its traceback.
 """
 
 from __future__ import annotations
@@ -46,3 +46,8 @@ class ImageError(DatasetError):
 
 class CalibrationError(DatasetError):
     """Camera intrinsics or an override file are invalid."""
+
+
+class TrainingDataError(DatasetError):
+    """Training frames are unusable: a folder that is not a synthetic sequence, a frame
+    without ground truth, a bad real-range spec, a crop larger than the frame."""
