@@ -22,9 +22,9 @@ sys.path.insert(0, str(REPO))
 def main(argv: list[str] | None = None) -> int:
     import torch
 
+    from datasets.training_frames import TEST_DATA, ensure_synthetic_data, load_synthetic_frames
     from uncertainty import uq_eval
-    from uncertainty.training import TEST_DATA, ensure_synthetic_data, load_synthetic_frames
-    from uncertainty.trust3r_predictor import load_backbone, load_head
+    from uncertainty.model_store import load_backbone, load_head
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--repeats", type=int, default=41)

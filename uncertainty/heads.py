@@ -22,6 +22,10 @@ camera frame of the pair.
 MC dropout (TRUST3R.md section 6): ``HeadConfig.dropout`` places ``nn.Dropout2d`` after
 every hidden block; ``set_mc_dropout(module, True)`` keeps those layers stochastic while
 the rest of the model stays in eval mode.
+
+Head families (``HEAD_KINDS``, ``build_head``): the Trust3R head with and without the gated
+residual, the heteroscedastic, MC-dropout, deep-ensemble (``GaussianResidualHead`` members),
+XYZ-NIG and retrained-confidence baselines; ``default_head_config`` is the shipped shape.
 """
 
 from __future__ import annotations
@@ -657,3 +661,76 @@ def set_mc_dropout(module: nn.Module, enabled: bool) -> int:
     if enabled and layers and all(layer.p == 0 for layer in layers):
         logger.warning("set_mc_dropout: all %d dropout layers have p = 0", len(layers))
     return len(layers)
+
+
+# --------------------------------------------------------------------------- head families
+
+#: Head families trained on the frozen backbone features (``build_head``).
+HEAD_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0", "hetero", "mc_dropout", "ensemble",
+                               "nig", "conf")
+#: The Trust3R family: with the gated residual mean, and the ablation trained with m = X0.
+TRUST3R_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0")
+
+
+class GaussianResidualHead(nn.Module):
+    """Gaussian head with its own mean: N(X0 + Delta, var I) (MC-dropout / ensemble member).
+
+    One ``ConvHead`` with 4 zero-initialised outputs (Delta (3), raw var (1)); var =
+    softplus(raw) + MIN_VAR, m^2. Returns ``GaussianOutput`` (mean (B, H, W, 3), var
+    (B, H, W)). With ``HeadConfig.dropout`` > 0 it is the MC-dropout model.
+    """
+
+    def __init__(self, config: HeadConfig):
+        super().__init__()
+        self.config = config
+        self.head = ConvHead(config, 4)
+
+    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
+                ) -> GaussianOutput:
+        raw = self.head(features, tuple(X0.shape[1:3]), fine).permute(0, 2, 3, 1)
+        return GaussianOutput(mean=X0 + raw[..., :3], var=var_from_raw(raw[..., 3]))
+
+
+class Ensemble(nn.Module):
+    """K independently trained ``GaussianResidualHead`` members (deep ensemble)."""
+
+    def __init__(self, config: HeadConfig, k: int):
+        super().__init__()
+        self.members = nn.ModuleList(GaussianResidualHead(config) for _ in range(k))
+
+
+def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
+               shared_trunk: bool = False, ray_basis: bool = False) -> nn.Module:
+    """An untrained head module of family ``kind`` (see ``HEAD_KINDS``).
+
+    ``shared_trunk``, ``ray_basis``: trust3r only (``Trust3RConfig``): one light head for the
+    NIW and mean outputs; Psi predicted in the pixel's ray basis. ``trust3r_x0`` is the NIW
+    head alone (m = X0).
+    """
+    if kind in TRUST3R_KINDS:
+        return Trust3RHead(Trust3RConfig(head, gated_residual=kind == "trust3r",
+                                         shared_trunk=shared_trunk, ray_basis=ray_basis))
+    if kind == "hetero":
+        return HeteroHead(head)
+    if kind == "mc_dropout":
+        return GaussianResidualHead(head)
+    if kind == "ensemble":
+        return Ensemble(head, ensemble_k)
+    if kind == "nig":
+        return NIGHead(head)
+    if kind == "conf":
+        return ConfHead(head)
+    raise UnknownNameError("head kind", kind, HEAD_KINDS)
+
+
+def default_head_config(kind: str, in_channels: int, fine_channels: int = 0, *,
+                        fine_hidden: int = 8, upsample_mode: str = "pixel_shuffle",
+                        fine_source: str = "features") -> HeadConfig:
+    """The shipped head shapes: light 3x3 stack at 1/8 on the tokens, pixel shuffle x8
+    (MC dropout p 0.1); ``fine_channels`` > 0 adds the full-resolution per-pixel MLP on the
+    backbone's fine features (an ablation)."""
+    return HeadConfig(in_channels=in_channels, hidden=32, num_layers=2, upsample=8,
+                      upsample_mode=upsample_mode,
+                      dropout=0.1 if kind == "mc_dropout" else 0.0,
+                      fine_channels=fine_channels, fine_hidden=fine_hidden,
+                      fine_source=fine_source)

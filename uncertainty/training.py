@@ -24,8 +24,10 @@ Both loops are resumable (a state file in ``work_dir`` with model, optimiser and
 the per-step data randomness is derived from (seed, step), so a resumed run draws the same
 batches), validate periodically and report progress through an optional callback (the CLI
 passes a tqdm bar). Shipped checkpoints are model state dicts plus
-``uncertainty/checkpoints/manifest.json`` (``write_manifest``); the loader lives in
-``uncertainty.trust3r_predictor``.
+``uncertainty/checkpoints/manifest.json``, written and read by ``uncertainty.model_store``
+(``save_model``, ``load_backbone``, ``load_head``). The frames, splits and augmentation
+come from ``datasets.training_frames``, the head modules from ``uncertainty.heads``
+(``build_head``).
 
 CLI: ``python -m uncertainty.training --help`` (the command that reproduces the shipped
 models is in benchmarks/UQ_REPORT.md).
@@ -35,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import math
 import sys
@@ -44,14 +45,25 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from datasets import tum
-from datasets.camera import TUM_DEPTH_SCALE
-from datasets.errors import Trust3RError
+from datasets.cli import run_cli
+from datasets.training_frames import (
+    CHECK_DATA,
+    SEVEN_SCENES_LICENCE,
+    TEST_DATA,
+    TRAIN_DATA,
+    VAL_DATA,
+    AugmentConfig,
+    FrameSet,
+    RealSpec,
+    augment_sample,
+    ensure_synthetic_data,
+    load_real_frames,
+    load_synthetic_frames,
+)
 from uncertainty.backbone import (
     CUE_CHANNELS,
     BackboneConfig,
@@ -61,15 +73,14 @@ from uncertainty.backbone import (
 )
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.heads import (
+    HEAD_KINDS,
+    TRUST3R_KINDS,
     UPSAMPLE_MODES,
-    ConfHead,
     ConvHead,
-    GaussianOutput,
+    Ensemble,
     HeadConfig,
-    HeteroHead,
-    NIGHead,
-    Trust3RConfig,
-    Trust3RHead,
+    build_head,
+    default_head_config,
     fine_input,
 )
 from uncertainty.losses import (
@@ -80,307 +91,23 @@ from uncertainty.losses import (
     nig_loss,
     niw_loss_terms,
 )
-from uncertainty.torch_dist import var_from_raw
+from uncertainty.model_store import checkpoint_name, load_backbone, save_model
 
 logger = logging.getLogger(__name__)
 
-#: Head families trained on the frozen backbone features.
-HEAD_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0", "hetero", "mc_dropout", "ensemble",
-                               "nig", "conf")
 #: alpha of the DUSt3R confidence loss ``c ||X0 - x|| - alpha log c`` (TRUST3R.md section 1),
 #: for the backbone's confidence and the retrained confidence head alike.
 CONF_ALPHA = 0.2
-#: The Trust3R family: with the gated residual mean, and the ablation trained with m = X0.
-TRUST3R_KINDS: tuple[str, ...] = ("trust3r", "trust3r_x0")
-
-#: Seeds of the synthetic sequences: train, validation (periodic and manifest), held-out test.
-TRAIN_SEEDS: tuple[int, ...] = tuple(range(1000, 1012))
-VAL_SEEDS: tuple[int, ...] = (2000, 2001)
-TEST_SEEDS: tuple[int, ...] = (2002, 2003)
 
 
 class TrainingError(UncertaintyError):
-    """Invalid training input (no frames, bad configuration, unreadable data)."""
+    """Invalid training input (an empty set, a bad configuration, an unknown stage).
+
+    Unreadable or inconsistent frames raise ``datasets.errors.TrainingDataError`` in
+    ``datasets.training_frames``."""
 
 
-# --------------------------------------------------------------------------- data
-
-
-@dataclass(frozen=True, eq=False)
-class FrameSet:
-    """RGB-D frames with ground truth (synthetic, or real with pseudo ground truth), stacked
-    in memory.
-
-    Attributes:
-        rgb: (N, H, W, 3) uint8 RGB.
-        depth: (N, H, W) float32 sensor depth, metres, 0 = missing.
-        gt_depth: (N, H, W) float32 ground-truth first-surface depth (real frames: the
-            leave-window-out TSDF render), metres, 0 = none.
-        K: (N, 3, 3) float32 intrinsics.
-        material: (N, H, W) uint8 ``datasets.synthetic_scene.Material`` ids, or None.
-        names: N strings "<sequence>/<index>".
-    """
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    gt_depth: np.ndarray
-    K: np.ndarray
-    material: np.ndarray | None
-    names: tuple[str, ...]
-
-    def __len__(self) -> int:
-        return int(self.rgb.shape[0])
-
-    def subset(self, index: Sequence[int]) -> FrameSet:
-        index = list(index)
-        return FrameSet(
-            rgb=self.rgb[index], depth=self.depth[index], gt_depth=self.gt_depth[index],
-            K=self.K[index], material=None if self.material is None else self.material[index],
-            names=tuple(self.names[i] for i in index),
-        )
-
-
-def _read_png(path: Path, what: str) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise TrainingError(f"cannot read {what} image {path}")
-    return image
-
-
-def load_synthetic_frames(folders: Sequence[str | Path], *, max_frames: int | None = None,
-                          stride: int = 1) -> FrameSet:
-    """Read synthetic sequences (``datasets.synthetic`` layout) into one ``FrameSet``.
-
-    Sensor rgb/depth come through ``datasets.tum.TumSequence``; ground-truth depth and
-    material masks are looked up in ``gt_depth.txt`` / ``masks.txt`` at each frame's depth
-    time stamp (the generator writes them on the depth clock).
-
-    Args:
-        folders: sequence folders.
-        max_frames: frames per sequence (after ``stride``), None for all.
-        stride: take every ``stride``-th frame.
-    """
-    rgb, depth, gt, Ks, mats, names = [], [], [], [], [], []
-    for folder in folders:
-        folder = Path(folder)
-        seq = tum.TumSequence(folder, stride=stride, max_frames=max_frames)
-        lists = {}
-        for key in ("gt_depth", "masks"):
-            path = folder / f"{key}.txt"
-            if not path.is_file():
-                raise TrainingError(f"{folder}: not a synthetic sequence (no {key}.txt)")
-            stamps, files = tum.read_file_list(path)
-            lists[key] = {f"{t:.6f}": folder / f for t, f in zip(stamps, files)}
-        for frame in seq:
-            key = f"{frame.depth_timestamp:.6f}"
-            if key not in lists["gt_depth"]:
-                raise TrainingError(f"{folder}: no gt_depth at depth time {key}")
-            rgb.append(frame.rgb)
-            depth.append(frame.depth.astype(np.float32))
-            gt.append(_read_png(lists["gt_depth"][key], "gt_depth").astype(np.float32)
-                      / TUM_DEPTH_SCALE)
-            mats.append(_read_png(lists["masks"][key], "mask").astype(np.uint8))
-            Ks.append(frame.K.astype(np.float32))
-            names.append(f"{folder.name}/{frame.index}")
-    if not rgb:
-        raise TrainingError(f"no frames found in {list(map(str, folders))}")
-    return FrameSet(rgb=np.stack(rgb), depth=np.stack(depth), gt_depth=np.stack(gt),
-                    K=np.stack(Ks), material=np.stack(mats), names=tuple(names))
-
-
-#: Licence line of the real training data, written into the manifest.
-SEVEN_SCENES_LICENCE = ("Microsoft Research 7-Scenes, non-commercial research use only; cite "
-                        "Shotton et al., Scene Coordinate Regression Forests for Camera "
-                        "Relocalization in RGB-D Images, CVPR 2013")
-
-
-@dataclass(frozen=True)
-class RealSpec:
-    """A frame range of a real sequence with leave-window-out pseudo ground truth.
-
-    Attributes:
-        path: sequence folder (TUM or 7-Scenes layout, ``datasets.open_sequence``).
-        first, stop: frame range [first, stop) of the folder; only these frames are fused
-            and labelled, so a training range and a held-out range never share labels.
-        every: label every this-many-th frame of the range.
-        window: frames on each side of a target left out of its TSDF (the frame is never
-            its own label).
-    """
-
-    path: str
-    first: int
-    stop: int
-    every: int = 5
-    window: int = 15
-
-    @classmethod
-    def parse(cls, text: str, **options) -> RealSpec:
-        """``PATH@FIRST:STOP`` (e.g. ``.../redkitchen_first1000@0:600``)."""
-        path, sep, rng = text.rpartition("@")
-        try:
-            if not sep:
-                raise ValueError
-            first, stop = (int(v) for v in rng.split(":"))
-        except ValueError:
-            raise TrainingError(f"real data spec {text!r}: expected PATH@FIRST:STOP") from None
-        if not 0 <= first < stop:
-            raise TrainingError(f"real data spec {text!r}: need 0 <= FIRST < STOP")
-        return cls(path=path, first=first, stop=stop, **options)
-
-    @property
-    def name(self) -> str:
-        return f"{Path(self.path).name}_{self.first}-{self.stop}_every{self.every}_w{self.window}"
-
-
-def load_real_frames(spec: RealSpec, *, cache_dir: str | Path | None = None,
-                     resolution: tuple[int, int] = (320, 240),
-                     progress: Callable[[int, int], object] | None = None) -> FrameSet:
-    """Frames of a real range with pseudo ground-truth depth (``RealSpec``), as a FrameSet.
-
-    Labels are ``datasets.pseudo_gt.leave_window_out_depth`` renders of a TSDF fused from
-    the range's own sensor depth and poses; they are cached in ``cache_dir`` (npz) since the
-    fusion takes minutes. ``gt_depth`` is 0 where the TSDF has no surface.
-    """
-    from datasets import open_sequence
-    from datasets.pseudo_gt import leave_window_out_depth
-
-    seq = open_sequence(spec.path, first_frame=spec.first, max_frames=spec.stop - spec.first,
-                        resize=resolution)
-    targets = list(range(0, len(seq), spec.every))
-    cache = Path(cache_dir) / f"{spec.name}_{resolution[0]}x{resolution[1]}.npz" if (
-        cache_dir is not None) else None
-    labels = None
-    if cache is not None and cache.is_file():
-        with np.load(cache) as f:
-            if list(f["targets"]) == targets:
-                labels = dict(zip(targets, f["depth"]))
-    if labels is None:
-        labels = leave_window_out_depth(seq, targets, window=spec.window, progress=progress)
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache.with_suffix(".tmp.npz")
-            np.savez_compressed(tmp, targets=np.asarray(targets),
-                                depth=np.stack([labels[t] for t in targets]))
-            tmp.replace(cache)
-    rgb, depth, gt, Ks, names = [], [], [], [], []
-    for t in targets:
-        frame = seq[t]
-        rgb.append(frame.rgb)
-        depth.append(np.nan_to_num(frame.depth.astype(np.float32), nan=0.0))
-        gt.append(np.asarray(labels[t], np.float32))
-        Ks.append(frame.K.astype(np.float32))
-        names.append(f"{Path(spec.path).name}/{spec.first + t}")
-    return FrameSet(rgb=np.stack(rgb), depth=np.stack(depth), gt_depth=np.stack(gt),
-                    K=np.stack(Ks), material=None, names=tuple(names))
-
-
-@dataclass(frozen=True)
-class DataSpec:
-    """Which synthetic sequences make a split (generated with ``datasets.synthetic``).
-
-    Attributes:
-        seeds: one sequence per seed.
-        frames: frames per sequence.
-        fps: frame rate of the generator, Hz (low: more viewpoint change per frame).
-        width, height: pixels (the tracking resolution).
-    """
-
-    seeds: tuple[int, ...]
-    frames: int
-    fps: float = 3.0
-    width: int = 320
-    height: int = 240
-
-    def folder_name(self, seed: int) -> str:
-        return f"seed{seed}_f{self.frames}_fps{self.fps:g}_{self.width}x{self.height}"
-
-
-TRAIN_DATA = DataSpec(seeds=TRAIN_SEEDS, frames=30)
-VAL_DATA = DataSpec(seeds=VAL_SEEDS, frames=15)
-TEST_DATA = DataSpec(seeds=TEST_SEEDS, frames=15)
-#: The small fixed set on which tests reproduce the manifest's check metrics.
-CHECK_DATA = DataSpec(seeds=(VAL_SEEDS[0],), frames=3)
-
-
-def ensure_synthetic_data(root: str | Path, spec: DataSpec,
-                          progress: Callable[[int], object] | None = None) -> list[Path]:
-    """Generate (once) and return the sequence folders of ``spec`` under ``root``."""
-    from datasets.synthetic import SyntheticConfig, cached_sequence
-
-    root = Path(root)
-    config = SyntheticConfig(width=spec.width, height=spec.height, fps=spec.fps)
-    return [cached_sequence(root / spec.folder_name(seed), frames=spec.frames, seed=seed,
-                            config=config, progress=progress) for seed in spec.seeds]
-
-
-@dataclass(frozen=True)
-class AugmentConfig:
-    """Backbone training augmentation (applied per sample).
-
-    Attributes:
-        crop: (height, width) of random crops, pixels, multiples of 8; K's principal point
-            is shifted by the crop offset.
-        hflip: probability of a horizontal flip (cx -> W - 1 - cx).
-        brightness, contrast, saturation: half-widths of multiplicative colour jitter.
-        depth_noise: probability of adding z-dependent axial noise sigma = k z^2.
-        depth_noise_k: k of that noise, 1/m.
-        max_holes: up to this many random rectangular holes punched into the sensor depth.
-        max_hole_px: largest hole side, pixels.
-    """
-
-    crop: tuple[int, int] = (192, 256)
-    hflip: float = 0.5
-    brightness: float = 0.25
-    contrast: float = 0.25
-    saturation: float = 0.25
-    depth_noise: float = 0.5
-    depth_noise_k: float = 0.003
-    max_holes: int = 3
-    max_hole_px: int = 48
-
-
-def augment_sample(rgb: np.ndarray, depth: np.ndarray, gt_depth: np.ndarray, K: np.ndarray,
-                   rng: np.random.Generator, config: AugmentConfig
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """One augmented training sample (inputs are not modified).
-
-    Args:
-        rgb: (H, W, 3) uint8; depth, gt_depth: (H, W) float32 m; K: (3, 3).
-
-    Returns:
-        rgb (h, w, 3) float32 in [0, 1], depth (h, w), gt_depth (h, w), K (3, 3) float32,
-        (h, w) = ``config.crop``; gt and K stay consistent (same crop and flip).
-    """
-    H, W = depth.shape
-    ch, cw = config.crop
-    if ch > H or cw > W:
-        raise TrainingError(f"augment: crop {config.crop} larger than the frame {H}x{W}")
-    y0, x0 = int(rng.integers(0, H - ch + 1)), int(rng.integers(0, W - cw + 1))
-    sl = (slice(y0, y0 + ch), slice(x0, x0 + cw))
-    rgb_f = rgb[sl].astype(np.float32) / 255.0
-    d, g = depth[sl].copy(), gt_depth[sl].copy()
-    K = K.astype(np.float32).copy()
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    if rng.random() < config.hflip:
-        rgb_f, d, g = rgb_f[:, ::-1], d[:, ::-1], g[:, ::-1]
-        K[0, 2] = cw - 1 - K[0, 2]
-    gray = rgb_f.mean(axis=-1, keepdims=True)
-    sat = 1.0 + rng.uniform(-config.saturation, config.saturation)
-    rgb_f = gray + sat * (rgb_f - gray)
-    con = 1.0 + rng.uniform(-config.contrast, config.contrast)
-    rgb_f = (rgb_f - rgb_f.mean()) * con + rgb_f.mean()
-    rgb_f = rgb_f * (1.0 + rng.uniform(-config.brightness, config.brightness))
-    rgb_f = np.clip(rgb_f, 0.0, 1.0).astype(np.float32)
-    d = np.ascontiguousarray(d)
-    if rng.random() < config.depth_noise:
-        noise = rng.standard_normal(d.shape).astype(np.float32) * config.depth_noise_k * d * d
-        d = np.where(d > 0, d + noise, 0.0).astype(np.float32)
-    for _ in range(int(rng.integers(0, config.max_holes + 1))):
-        hh, ww = (int(v) for v in rng.integers(4, config.max_hole_px + 1, size=2))
-        yy, xx = int(rng.integers(0, ch - hh + 1)), int(rng.integers(0, cw - ww + 1))
-        d[yy:yy + hh, xx:xx + ww] = 0.0
-    return np.ascontiguousarray(rgb_f), d, np.ascontiguousarray(g), K
+# --------------------------------------------------------------------------- tensors
 
 
 def gt_points(gt_depth: Tensor, K: Tensor, max_depth: float) -> tuple[Tensor, Tensor]:
@@ -620,33 +347,6 @@ def concat_features(sets: Sequence[FeatureSet]) -> FeatureSet:
 # --------------------------------------------------------------------------- heads
 
 
-class GaussianResidualHead(nn.Module):
-    """Gaussian head with its own mean: N(X0 + Delta, var I) (MC-dropout / ensemble member).
-
-    One ``ConvHead`` with 4 zero-initialised outputs (Delta (3), raw var (1)); var =
-    softplus(raw) + MIN_VAR, m^2. Returns ``GaussianOutput`` (mean (B, H, W, 3), var
-    (B, H, W)). With ``HeadConfig.dropout`` > 0 it is the MC-dropout model.
-    """
-
-    def __init__(self, config: HeadConfig):
-        super().__init__()
-        self.config = config
-        self.head = ConvHead(config, 4)
-
-    def forward(self, features: Tensor, X0: Tensor, fine: Tensor | None = None
-                ) -> GaussianOutput:
-        raw = self.head(features, tuple(X0.shape[1:3]), fine).permute(0, 2, 3, 1)
-        return GaussianOutput(mean=X0 + raw[..., :3], var=var_from_raw(raw[..., 3]))
-
-
-class Ensemble(nn.Module):
-    """K independently trained ``GaussianResidualHead`` members (deep ensemble)."""
-
-    def __init__(self, config: HeadConfig, k: int):
-        super().__init__()
-        self.members = nn.ModuleList(GaussianResidualHead(config) for _ in range(k))
-
-
 @dataclass(frozen=True)
 class HeadTrainConfig:
     """Head training run on the frozen backbone (TRUST3R.md section 7).
@@ -699,30 +399,6 @@ class HeadTrainConfig:
     @property
     def lr(self) -> float:
         return self.base_lr * self.batch / 10.0
-
-
-def build_head(kind: str, head: HeadConfig, *, ensemble_k: int = 5,
-               shared_trunk: bool = False, ray_basis: bool = False) -> nn.Module:
-    """An untrained head module of family ``kind`` (see ``HEAD_KINDS``).
-
-    ``shared_trunk``, ``ray_basis``: trust3r only (``Trust3RConfig``): one light head for the
-    NIW and mean outputs; Psi predicted in the pixel's ray basis. ``trust3r_x0`` is the NIW
-    head alone (m = X0).
-    """
-    if kind in TRUST3R_KINDS:
-        return Trust3RHead(Trust3RConfig(head, gated_residual=kind == "trust3r",
-                                         shared_trunk=shared_trunk, ray_basis=ray_basis))
-    if kind == "hetero":
-        return HeteroHead(head)
-    if kind == "mc_dropout":
-        return GaussianResidualHead(head)
-    if kind == "ensemble":
-        return Ensemble(head, ensemble_k)
-    if kind == "nig":
-        return NIGHead(head)
-    if kind == "conf":
-        return ConfHead(head)
-    raise UnknownNameError("head kind", kind, HEAD_KINDS)
 
 
 def head_loss(kind: str, model: nn.Module, features: Tensor, fine: Tensor | None, X0: Tensor,
@@ -870,75 +546,7 @@ def train_head(*, train: FeatureSet, val: FeatureSet | None, config: HeadTrainCo
     return model.eval(), history
 
 
-# --------------------------------------------------------------------------- manifest
-
-
-def _jsonable(value):
-    if dataclasses.is_dataclass(value):
-        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    return value
-
-
-def save_model(out_dir: str | Path, name: str, model: nn.Module, *, kind: str, config,
-               history: dict, data: dict, check_metrics: dict | None = None) -> Path:
-    """Write ``name`` (a state dict) into ``out_dir`` and its entry into manifest.json.
-
-    The manifest maps each model name to its file, sha256, size, config, data seeds,
-    training time and validation metrics (``uncertainty.trust3r_predictor`` reads it).
-    """
-    from uncertainty.trust3r_predictor import MANIFEST_NAME, sha256_file
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"{name}.pt"
-    state = {k: v.detach().clone().contiguous() for k, v in model.state_dict().items()}
-    tmp = path.with_suffix(".pt.tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-    manifest_path = out_dir / MANIFEST_NAME
-    manifest = (json.loads(manifest_path.read_text()) if manifest_path.is_file()
-                else {"format": 1, "models": {}})
-    manifest["models"][name] = {
-        "file": path.name,
-        "sha256": sha256_file(path),
-        "bytes": path.stat().st_size,
-        "kind": kind,
-        "config": _jsonable(config),
-        "data": _jsonable(data),
-        "train_time_s": round(float(history.get("time_s", 0.0)), 1),
-        "steps": int(history.get("steps", 0)),
-        "val_metrics": _jsonable(history["val"][-1][1]) if history.get("val") else {},
-        "val_history": _jsonable(history.get("val", [])),
-        "check_metrics": _jsonable(check_metrics or {}),
-        "torch": torch.__version__,
-    }
-    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    tmp = manifest_path.with_suffix(".json.tmp")
-    tmp.write_text(text)
-    tmp.replace(manifest_path)
-    return path
-
-
 # --------------------------------------------------------------------------- CLI
-
-
-def default_head_config(kind: str, in_channels: int, fine_channels: int = 0, *,
-                        fine_hidden: int = 8, upsample_mode: str = "pixel_shuffle",
-                        fine_source: str = "features") -> HeadConfig:
-    """The shipped head shapes: light 3x3 stack at 1/8 on the tokens, pixel shuffle x8
-    (MC dropout p 0.1); ``fine_channels`` > 0 adds the full-resolution per-pixel MLP on the
-    backbone's fine features (an ablation)."""
-    return HeadConfig(in_channels=in_channels, hidden=32, num_layers=2, upsample=8,
-                      upsample_mode=upsample_mode,
-                      dropout=0.1 if kind == "mc_dropout" else 0.0,
-                      fine_channels=fine_channels, fine_hidden=fine_hidden,
-                      fine_source=fine_source)
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -1001,9 +609,12 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tqdm import tqdm
+    """``python -m uncertainty.training``: 0, or 1 after one ``error:`` line (``run_cli``)."""
+    return run_cli(_main, argv)
 
-    from uncertainty.trust3r_predictor import checkpoint_name, load_backbone
+
+def _main(argv: list[str] | None) -> int:
+    from tqdm import tqdm  # only the command line draws progress bars
 
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -1011,94 +622,88 @@ def main(argv: list[str] | None = None) -> int:
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     for s in stages:
         if s != "backbone" and s not in HEAD_KINDS:
-            print(f"error: unknown stage {s!r}; valid: backbone, {', '.join(HEAD_KINDS)}",
-                  file=sys.stderr)
-            return 1
-    try:
-        data: dict[str, FrameSet] = {}
-        for split, spec in (("train", TRAIN_DATA), ("val", VAL_DATA), ("check", CHECK_DATA)):
-            with tqdm(desc=f"data {split}", unit="frame", leave=False) as bar:
-                folders = ensure_synthetic_data(args.data_dir, spec, progress=bar.update)
-            data[split] = load_synthetic_frames(folders)
-        data_info = {"train": dataclasses.asdict(TRAIN_DATA), "val": dataclasses.asdict(VAL_DATA),
-                     "check": dataclasses.asdict(CHECK_DATA), "test": dataclasses.asdict(TEST_DATA)}
-        real: dict[str, list[FrameSet]] = {"train": [], "val": []}
-        for split, texts in (("train", args.real_train), ("val", args.real_val)):
-            for text in texts:
-                spec = RealSpec.parse(text, every=args.real_every, window=args.real_window)
-                with tqdm(desc=f"labels {spec.name}", unit="frame", leave=False) as bar:
-                    real[split].append(load_real_frames(
-                        spec, cache_dir=args.label_cache,
-                        progress=lambda done, total, bar=bar: bar.update(1)))
-                data_info.setdefault(f"real_{split}", []).append(
-                    {**dataclasses.asdict(spec), "path": Path(spec.path).name,
-                     "frames": len(real[split][-1]),
-                     "labels": "leave-window-out TSDF pseudo ground truth "
-                               "(datasets.pseudo_gt.leave_window_out_depth)",
-                     "licence": SEVEN_SCENES_LICENCE if "7scenes" in spec.path
-                     or "redkitchen" in spec.path else "see the data set's licence"})
-        work = Path(args.work_dir)
-        if "backbone" in stages:
-            cfg = BackboneTrainConfig(steps=args.backbone_steps, seed=args.seed)
-            with tqdm(total=cfg.steps, desc="backbone", unit="step") as bar:
+            raise TrainingError(f"unknown stage {s!r}; valid: backbone, {', '.join(HEAD_KINDS)}")
+    data: dict[str, FrameSet] = {}
+    for split, spec in (("train", TRAIN_DATA), ("val", VAL_DATA), ("check", CHECK_DATA)):
+        with tqdm(desc=f"data {split}", unit="frame", leave=False) as bar:
+            folders = ensure_synthetic_data(args.data_dir, spec, progress=bar.update)
+        data[split] = load_synthetic_frames(folders)
+    data_info = {"train": dataclasses.asdict(TRAIN_DATA), "val": dataclasses.asdict(VAL_DATA),
+                 "check": dataclasses.asdict(CHECK_DATA), "test": dataclasses.asdict(TEST_DATA)}
+    real: dict[str, list[FrameSet]] = {"train": [], "val": []}
+    for split, texts in (("train", args.real_train), ("val", args.real_val)):
+        for text in texts:
+            spec = RealSpec.parse(text, every=args.real_every, window=args.real_window)
+            with tqdm(desc=f"labels {spec.name}", unit="frame", leave=False) as bar:
+                real[split].append(load_real_frames(
+                    spec, cache_dir=args.label_cache,
+                    progress=lambda done, total, bar=bar: bar.update(1)))
+            data_info.setdefault(f"real_{split}", []).append(
+                {**dataclasses.asdict(spec), "path": Path(spec.path).name,
+                 "frames": len(real[split][-1]),
+                 "labels": "leave-window-out TSDF pseudo ground truth "
+                           "(datasets.pseudo_gt.leave_window_out_depth)",
+                 "licence": SEVEN_SCENES_LICENCE if "7scenes" in spec.path
+                 or "redkitchen" in spec.path else "see the data set's licence"})
+    work = Path(args.work_dir)
+    if "backbone" in stages:
+        cfg = BackboneTrainConfig(steps=args.backbone_steps, seed=args.seed)
+        with tqdm(total=cfg.steps, desc="backbone", unit="step") as bar:
+            def progress(n, info, bar=bar):
+                bar.update(n)
+                bar.set_postfix(loss=f"{info['loss']:.4f}", refresh=False)
+            model, hist = train_backbone(train=data["train"], val=data["val"], config=cfg,
+                                         work_dir=work, progress=progress)
+        check = evaluate_backbone(model, data["check"], alpha=cfg.alpha)
+        save_model(args.out_dir, "backbone", model, kind="backbone", config=cfg,
+                   history=hist, data=data_info, check_metrics=check)
+    heads = [s for s in stages if s != "backbone"]
+    if heads:
+        backbone = load_backbone(args.out_dir)
+        keep = {"keep_fine": args.head_fine_hidden > 0, "fine_source": args.fine_source}
+        feats = {k: precompute_features(backbone, data[k], **keep)
+                 for k in ("train", "val", "check")}
+        for k in ("train", "val"):
+            if real[k]:
+                feats[k] = concat_features([feats[k]] + [
+                    precompute_features(backbone, f, **keep) for f in real[k]])
+        for kind in heads:
+            epochs = args.head_epochs
+            if kind not in TRUST3R_KINDS and args.baseline_epochs:
+                epochs = args.baseline_epochs
+            if kind == "ensemble" and args.ensemble_epochs:
+                epochs = args.ensemble_epochs
+            fine = 0
+            if args.head_fine_hidden > 0:
+                fine = {"features": backbone.config.fine_channels, "cues": CUE_CHANNELS,
+                        "both": backbone.config.fine_channels + CUE_CHANNELS
+                        }[args.fine_source]
+            head = default_head_config(kind, backbone.config.feature_channels, fine,
+                                       fine_hidden=args.head_fine_hidden or 8,
+                                       upsample_mode=args.head_upsample,
+                                       fine_source=args.fine_source)
+            cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
+                                  base_lr=args.head_lr, head=head,
+                                  shared_trunk=kind in TRUST3R_KINDS
+                                  and args.trust3r_trunk == "shared",
+                                  ray_basis=kind in TRUST3R_KINDS and args.ray_basis,
+                                  niw_loss=NIWLossConfig(
+                                      lambda_evi=args.lambda_evi,
+                                      variant=args.niw_regulariser,
+                                      lambda_reg=args.lambda_reg if kind == "trust3r"
+                                      else 0.0,
+                                      evidence_scale=args.evidence_scale))
+            steps = epochs * math.ceil(len(feats["train"]) / cfg.batch) * (
+                cfg.ensemble_k if kind == "ensemble" else 1)
+            with tqdm(total=steps, desc=kind, unit="step") as bar:
                 def progress(n, info, bar=bar):
                     bar.update(n)
                     bar.set_postfix(loss=f"{info['loss']:.4f}", refresh=False)
-                model, hist = train_backbone(train=data["train"], val=data["val"], config=cfg,
-                                             work_dir=work, progress=progress)
-            check = evaluate_backbone(model, data["check"], alpha=cfg.alpha)
-            save_model(args.out_dir, "backbone", model, kind="backbone", config=cfg,
-                       history=hist, data=data_info, check_metrics=check)
-        heads = [s for s in stages if s != "backbone"]
-        if heads:
-            backbone = load_backbone(args.out_dir)
-            keep = {"keep_fine": args.head_fine_hidden > 0, "fine_source": args.fine_source}
-            feats = {k: precompute_features(backbone, data[k], **keep)
-                     for k in ("train", "val", "check")}
-            for k in ("train", "val"):
-                if real[k]:
-                    feats[k] = concat_features([feats[k]] + [
-                        precompute_features(backbone, f, **keep) for f in real[k]])
-            for kind in heads:
-                epochs = args.head_epochs
-                if kind not in TRUST3R_KINDS and args.baseline_epochs:
-                    epochs = args.baseline_epochs
-                if kind == "ensemble" and args.ensemble_epochs:
-                    epochs = args.ensemble_epochs
-                fine = 0
-                if args.head_fine_hidden > 0:
-                    fine = {"features": backbone.config.fine_channels, "cues": CUE_CHANNELS,
-                            "both": backbone.config.fine_channels + CUE_CHANNELS
-                            }[args.fine_source]
-                head = default_head_config(kind, backbone.config.feature_channels, fine,
-                                           fine_hidden=args.head_fine_hidden or 8,
-                                           upsample_mode=args.head_upsample,
-                                           fine_source=args.fine_source)
-                cfg = HeadTrainConfig(kind=kind, epochs=epochs, seed=args.seed,
-                                      base_lr=args.head_lr, head=head,
-                                      shared_trunk=kind in TRUST3R_KINDS
-                                      and args.trust3r_trunk == "shared",
-                                      ray_basis=kind in TRUST3R_KINDS and args.ray_basis,
-                                      niw_loss=NIWLossConfig(
-                                          lambda_evi=args.lambda_evi,
-                                          variant=args.niw_regulariser,
-                                          lambda_reg=args.lambda_reg if kind == "trust3r"
-                                          else 0.0,
-                                          evidence_scale=args.evidence_scale))
-                steps = epochs * math.ceil(len(feats["train"]) / cfg.batch) * (
-                    cfg.ensemble_k if kind == "ensemble" else 1)
-                with tqdm(total=steps, desc=kind, unit="step") as bar:
-                    def progress(n, info, bar=bar):
-                        bar.update(n)
-                        bar.set_postfix(loss=f"{info['loss']:.4f}", refresh=False)
-                    model, hist = train_head(train=feats["train"], val=feats["val"],
-                                             config=cfg, work_dir=work, progress=progress)
-                check = evaluate_head(kind, model, feats["check"], cfg)
-                save_model(args.out_dir, checkpoint_name(kind, args.seed), model, kind=kind,
-                           config=cfg, history=hist, data=data_info, check_metrics=check)
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+                model, hist = train_head(train=feats["train"], val=feats["val"],
+                                         config=cfg, work_dir=work, progress=progress)
+            check = evaluate_head(kind, model, feats["check"], cfg)
+            save_model(args.out_dir, checkpoint_name(kind, args.seed), model, kind=kind,
+                       config=cfg, history=hist, data=data_info, check_metrics=check)
     return 0
 
 

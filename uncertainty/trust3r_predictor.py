@@ -27,19 +27,15 @@ masks from a fixed seed inside ``torch.random.fork_rng`` (the global RNG is unto
 torch is imported only here (and in the other torch modules of ``uncertainty``), never by
 ``slam``; the predictor registry resolves these classes lazily by name.
 
-Checkpoints: ``uncertainty/checkpoints/<name>.pt`` (state dicts) and ``manifest.json``
-(sha256, size, config, data seeds, training time, validation and check metrics per
-model). Every load verifies the hash; a missing or altered file raises ``CheckpointError``
-naming the file with the expected and actual hash.
+Checkpoints: ``uncertainty/checkpoints/<name>.pt`` (state dicts) and ``manifest.json``,
+read through ``uncertainty.model_store`` (``load_backbone``, ``load_head``), which verifies
+every file's hash and raises ``CheckpointError`` on a missing or altered file.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 from dataclasses import dataclass, fields
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -47,19 +43,17 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from datasets.frame import Frame
-from uncertainty.backbone import BackboneConfig, BackboneOutput, RGBDBackbone, rgb_to_tensor
+from uncertainty.backbone import BackboneOutput, rgb_to_tensor
 from uncertainty.errors import UncertaintyError, UnknownNameError
-from uncertainty.heads import HeadConfig, fine_input, head_config_of, set_mc_dropout
+from uncertainty.heads import fine_input, head_config_of, set_mc_dropout
 from uncertainty.losses import CONF_LOGIT_MAX
+from uncertainty.model_store import load_backbone, load_head
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import config_from_options
 from uncertainty.torch_dist import nig_decompose, niw_decompose
 
 logger = logging.getLogger(__name__)
 
-MANIFEST_NAME = "manifest.json"
-#: Folder of the shipped checkpoints.
-DEFAULT_CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
 #: Methods of ``EmbeddedPredictor`` (registry names in ``PREDICTOR_NAMES``).
 METHODS: tuple[str, ...] = ("trust3r", "trust3r_x0", "backbone", "conf", "hetero",
                             "mc_dropout", "ensemble", "nig")
@@ -82,98 +76,6 @@ READOUTS: dict[str, tuple[str, ...]] = {
 CONF_SOURCES: tuple[str, ...] = ("head", "backbone")
 #: Noise floor (m^2) added to moment-matched MC-dropout / ensemble variances for NLL.
 GAUSSIAN_VAR_FLOOR = 1e-6
-
-
-class CheckpointError(UncertaintyError):
-    """A shipped checkpoint is missing, altered (hash mismatch) or not in the manifest."""
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def load_manifest(checkpoint_dir: str | Path | None = None) -> dict:
-    """The parsed ``manifest.json`` of ``checkpoint_dir`` (default: the shipped folder)."""
-    path = Path(checkpoint_dir or DEFAULT_CHECKPOINT_DIR) / MANIFEST_NAME
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint manifest {path} not found")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: invalid JSON ({exc})") from None
-    if not isinstance(manifest.get("models"), dict):
-        raise CheckpointError(f"{path}: no 'models' mapping")
-    return manifest
-
-
-def load_verified_state(name: str, checkpoint_dir: str | Path | None = None
-                        ) -> tuple[dict[str, Tensor], dict]:
-    """State dict and manifest entry of model ``name``, after checking its sha256.
-
-    Raises:
-        CheckpointError: unknown name, missing file, or hash mismatch (message names the
-            file and both hashes).
-    """
-    folder = Path(checkpoint_dir or DEFAULT_CHECKPOINT_DIR)
-    manifest = load_manifest(folder)
-    if name not in manifest["models"]:
-        raise CheckpointError(f"{folder / MANIFEST_NAME}: no model {name!r}; available: "
-                              f"{', '.join(sorted(manifest['models']))}")
-    entry = manifest["models"][name]
-    path = folder / entry["file"]
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file {path} is missing (manifest expects sha256 "
-                              f"{entry['sha256']})")
-    actual = sha256_file(path)
-    if actual != entry["sha256"]:
-        raise CheckpointError(f"checkpoint file {path}: sha256 mismatch, expected "
-                              f"{entry['sha256']}, got {actual}")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    return state, entry
-
-
-def backbone_config_from_dict(d: dict) -> BackboneConfig:
-    """``BackboneConfig`` from its JSON form (lists back to tuples)."""
-    d = dict(d)
-    d["dec_dilations"] = tuple(d["dec_dilations"])
-    return BackboneConfig(**d)
-
-
-def load_backbone(checkpoint_dir: str | Path | None = None) -> RGBDBackbone:
-    """The shipped, frozen backbone in eval mode (hash-verified)."""
-    state, entry = load_verified_state("backbone", checkpoint_dir)
-    model = RGBDBackbone(backbone_config_from_dict(entry["config"]["model"]))
-    model.load_state_dict(state)
-    for p in model.parameters():
-        p.requires_grad_(False)
-    return model.eval()
-
-
-def checkpoint_name(kind: str, seed: int = 0) -> str:
-    """Manifest name of head family ``kind`` trained with head seed ``seed``."""
-    return kind if seed == 0 else f"{kind}_seed{seed}"
-
-
-def load_head(kind: str, checkpoint_dir: str | Path | None = None, *, seed: int = 0
-              ) -> tuple[nn.Module, dict]:
-    """A shipped head of family ``kind`` (head-training ``seed``) in eval mode and its
-    manifest entry."""
-    from uncertainty.training import build_head
-
-    state, entry = load_verified_state(checkpoint_name(kind, seed), checkpoint_dir)
-    cfg = entry["config"]
-    model = build_head(kind, HeadConfig(**cfg["head"]), ensemble_k=int(cfg["ensemble_k"]),
-                       shared_trunk=bool(cfg.get("shared_trunk", False)),
-                       ray_basis=bool(cfg.get("ray_basis", False)))
-    model.load_state_dict(state)
-    for p in model.parameters():
-        p.requires_grad_(False)
-    return model.eval(), entry
 
 
 # --------------------------------------------------------------------------- inference

@@ -33,18 +33,20 @@ uses seed 0.
 
 Data and labels:
 
-- synthetic (default): held-out frames ``training.TEST_DATA`` (seeds disjoint from training
-  and validation), ground truth = the renderer's true first-surface depth. The headline
-  ``rows`` use the raw alignment (the truth is exact, so the protocol's fit is unbiased and
-  the numbers stay comparable with earlier reports).
+- synthetic (default): held-out frames ``datasets.training_frames.TEST_DATA`` (seeds
+  disjoint from training and validation), ground truth = the renderer's true
+  first-surface depth. The headline ``rows`` use the raw alignment (the truth is exact,
+  so the protocol's fit is unbiased and the numbers stay comparable with earlier
+  reports).
 - ``--real`` (``REAL_SETS``, test data only, never trained or tuned on): the TUM fr1_rpy
   subset (frames 0-199, every 5th scored) and the 7-Scenes redkitchen held-out range
   (frames 700-999, every 5th scored). Labels are leave-window-out pseudo ground truth
-  (``training.load_real_frames`` -> ``datasets.pseudo_gt.leave_window_out_depth``): the
-  depth of each scored frame is ray-cast from a TSDF fused (ground-truth poses, 1 cm
-  voxels) from every 10th frame of the same range outside the target's block of up to 30
-  frames widened by ``window`` (15) frames each side, so no frame's own sensor depth, nor
-  that of its 15 neighbours each side, is in its label, and the labels of one range hold
+  (``datasets.training_frames.load_real_frames`` ->
+  ``datasets.pseudo_gt.leave_window_out_depth``): the depth of each scored frame is
+  ray-cast from a TSDF fused (ground-truth poses, 1 cm voxels) from every 10th frame of
+  the same range outside the target's block of up to 30 frames widened by ``window``
+  (15) frames each side, so no frame's own sensor depth, nor that of its 15 neighbours
+  each side, is in its label, and the labels of one range hold
   no depth from another. Labels are cached in ``--real-cache``. ``gt_depth`` is 0 where
   the fused surface is not hit. The headline ``rows`` use the robust alignment: the labels carry
   TSDF outliers and the hole-filled pixels carry the backbone's largest errors, either of
@@ -73,29 +75,27 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datasets.errors import Trust3RError
+from datasets.cli import run_cli
 from datasets.synthetic_scene import Material
-from uncertainty import metrics
-from uncertainty.errors import UncertaintyError, UnknownNameError
-from uncertainty.heads import fine_input, head_config_of
-from uncertainty.torch_dist import gaussian_nll, nig_nll, niw_logpdf
-from uncertainty.training import (
+from datasets.training_frames import (
     TEST_DATA,
     FrameSet,
     RealSpec,
-    frames_to_tensors,
-    gt_points,
+    ensure_synthetic_data,
     load_real_frames,
+    load_synthetic_frames,
 )
+from uncertainty import metrics
+from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.heads import fine_input, head_config_of
+from uncertainty.model_store import checkpoint_name, load_backbone, load_head, load_manifest
+from uncertainty.torch_dist import gaussian_nll, nig_nll, niw_logpdf
+from uncertainty.training import frames_to_tensors, gt_points
 from uncertainty.trust3r_predictor import (
     METHODS,
     NIW_METHODS,
     READOUTS,
     MethodOutput,
-    checkpoint_name,
-    load_backbone,
-    load_head,
-    load_manifest,
     run_method,
 )
 
@@ -816,43 +816,42 @@ def _load_real_sets(args) -> dict[str, tuple[RealSpec, FrameSet]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tqdm import tqdm
+    """``python -m uncertainty.uq_eval``: 0, or 1 after one ``error:`` line (``run_cli``)."""
+    return run_cli(_main, argv)
 
-    from uncertainty.training import ensure_synthetic_data, load_synthetic_frames
+
+def _main(argv: list[str] | None) -> int:
+    from tqdm import tqdm  # only the command line draws progress bars
 
     args = _parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
-    try:
-        methods = _name_list(args.methods, METHODS, "method")
-        seeds = _int_list(args.seeds, "--seeds")
-        if args.max_frames is not None and args.max_frames < 1:
-            raise UncertaintyError(f"--max-frames must be >= 1, got {args.max_frames}")
-        config = UQEvalConfig(methods=methods, seeds=seeds,
-                              primary=Alignment.ROBUST if args.real else Alignment.RAW,
-                              latency_repeats=0 if args.real else args.latency_repeats)
-        if args.real:
-            sets = _load_real_sets(args)
-        else:
-            if args.test_frames < 1:
-                raise UncertaintyError(f"--test-frames must be >= 1, got {args.test_frames}")
-            spec = replace(TEST_DATA, frames=args.test_frames)
-            folders = ensure_synthetic_data(args.data_dir, spec)
-            sets = {"synthetic": (spec, load_synthetic_frames(folders,
-                                                               max_frames=args.max_frames))}
-        blocks = {}
-        for name, (spec, frames) in sets.items():
-            with tqdm(total=len(frames), desc=f"uq_eval {name}", unit="frame") as bar:
-                blocks[name] = evaluate(frames, checkpoint_dir=args.checkpoint_dir,
-                                        config=config, progress=bar.update)
-            blocks[name]["readouts"] = {m: list(READOUTS[m]) for m in methods}
-            blocks[name]["data"] = (real_data_summary(frames, spec) if args.real else
-                                    {"seeds": list(TEST_DATA.seeds),
-                                     "frames_per_seq": args.test_frames,
-                                     "fps": TEST_DATA.fps, "n_frames": len(frames)})
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    methods = _name_list(args.methods, METHODS, "method")
+    seeds = _int_list(args.seeds, "--seeds")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise UncertaintyError(f"--max-frames must be >= 1, got {args.max_frames}")
+    config = UQEvalConfig(methods=methods, seeds=seeds,
+                          primary=Alignment.ROBUST if args.real else Alignment.RAW,
+                          latency_repeats=0 if args.real else args.latency_repeats)
+    if args.real:
+        sets = _load_real_sets(args)
+    else:
+        if args.test_frames < 1:
+            raise UncertaintyError(f"--test-frames must be >= 1, got {args.test_frames}")
+        spec = replace(TEST_DATA, frames=args.test_frames)
+        folders = ensure_synthetic_data(args.data_dir, spec)
+        sets = {"synthetic": (spec, load_synthetic_frames(folders,
+                                                           max_frames=args.max_frames))}
+    blocks = {}
+    for name, (spec, frames) in sets.items():
+        with tqdm(total=len(frames), desc=f"uq_eval {name}", unit="frame") as bar:
+            blocks[name] = evaluate(frames, checkpoint_dir=args.checkpoint_dir,
+                                    config=config, progress=bar.update)
+        blocks[name]["readouts"] = {m: list(READOUTS[m]) for m in methods}
+        blocks[name]["data"] = (real_data_summary(frames, spec) if args.real else
+                                {"seeds": list(TEST_DATA.seeds),
+                                 "frames_per_seq": args.test_frames,
+                                 "fps": TEST_DATA.fps, "n_frames": len(frames)})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     effective = _jsonable({**asdict(config), "checkpoint_dir": args.checkpoint_dir,

@@ -1,5 +1,6 @@
-"""Tests of uncertainty/training.py: data loading, augmentation, tiny training runs that
-reduce each loss, resumable state files and the checkpoint manifest."""
+"""Tests of uncertainty/training.py (tiny training runs that reduce each loss, resumable
+state files) and of writing the checkpoint manifest (uncertainty/model_store.py). Frame
+loading and augmentation are tested in tests/datasets/test_training_frames.py."""
 
 from __future__ import annotations
 
@@ -9,25 +10,22 @@ import numpy as np
 import pytest
 import torch
 
-from uncertainty.backbone import BackboneConfig, unproject_depth
-from uncertainty.heads import HeadConfig
+from datasets.synthetic import SyntheticConfig, generate_sequence
+from datasets.training_frames import AugmentConfig, load_synthetic_frames
+from uncertainty.backbone import BackboneConfig, RGBDBackbone
+from uncertainty.heads import HEAD_KINDS, HeadConfig, build_head
+from uncertainty.model_store import CheckpointError, load_verified_state, save_model
 from uncertainty.training import (
-    HEAD_KINDS,
-    AugmentConfig,
     BackboneTrainConfig,
     HeadTrainConfig,
     TrainingError,
-    augment_sample,
-    build_head,
     evaluate_backbone,
     evaluate_head,
-    load_synthetic_frames,
+    main,
     precompute_features,
-    save_model,
     train_backbone,
     train_head,
 )
-from uncertainty.trust3r_predictor import CheckpointError, load_verified_state
 
 torch.set_num_threads(1)
 
@@ -38,8 +36,6 @@ AUG = AugmentConfig(crop=(32, 48), max_hole_px=12)
 @pytest.fixture(scope="module")
 def tiny_frames(tmp_path_factory):
     """6 synthetic 64x48 frames (2 sequences, seeds outside the shipped splits)."""
-    from datasets.synthetic import SyntheticConfig, generate_sequence
-
     root = tmp_path_factory.mktemp("tiny")
     folders = [
         generate_sequence(root / f"s{seed}", frames=3, seed=seed,
@@ -49,50 +45,10 @@ def tiny_frames(tmp_path_factory):
     return load_synthetic_frames(folders)
 
 
-def test_load_synthetic_frames(tiny_frames):
-    f = tiny_frames
-    assert len(f) == 6 and f.rgb.shape == (6, 48, 64, 3) and f.rgb.dtype == np.uint8
-    assert f.depth.shape == f.gt_depth.shape == (6, 48, 64)
-    assert f.material.shape == (6, 48, 64) and f.K.shape == (6, 3, 3)
-    assert (f.gt_depth > 0).mean() > 0.9
-    both = (f.depth > 0) & (f.gt_depth > 0)
-    # The sensor model is noisy but close to the ground truth on most pixels.
-    assert np.median(np.abs(f.depth - f.gt_depth)[both]) < 0.05
-
-
-def test_load_rejects_non_synthetic_folder(tmp_path):
-    with pytest.raises(Exception, match="not found|no gt_depth|not a synthetic"):
-        load_synthetic_frames([tmp_path / "missing"])
-
-
-def test_augment_keeps_points_consistent_with_K(tiny_frames):
-    f = tiny_frames
-    rng = np.random.default_rng(3)
-    for flip in (0.0, 1.0):
-        cfg = AugmentConfig(crop=(32, 48), hflip=flip, depth_noise=0.0, max_holes=0)
-        rgb, depth, gt, K = augment_sample(f.rgb[0], f.depth[0], f.gt_depth[0], f.K[0], rng,
-                                           cfg)
-        assert rgb.shape == (32, 48, 3) and depth.shape == gt.shape == (32, 48)
-        assert 0.0 <= rgb.min() and rgb.max() <= 1.0
-        pts = unproject_depth(torch.from_numpy(gt)[None], torch.from_numpy(K)[None])[0].numpy()
-        full = unproject_depth(torch.from_numpy(f.gt_depth[:1]), torch.from_numpy(f.K[:1]))
-        full = full[0].numpy().reshape(-1, 3)
-        # Each augmented point is an original point, with x mirrored under a flip.
-        if flip:
-            pts = pts * np.array([-1.0, 1.0, 1.0], np.float32)
-        d = np.abs(full[None, :, :] - pts.reshape(-1, 1, 3)[::97]).max(-1).min(-1)
-        assert d.max() < 1e-4
-    with pytest.raises(TrainingError, match="crop"):
-        augment_sample(f.rgb[0], f.depth[0], f.gt_depth[0], f.K[0], rng,
-                       AugmentConfig(crop=(64, 64)))
-
-
 def test_tiny_backbone_training_reduces_the_confidence_loss(tiny_frames, tmp_path):
     cfg = BackboneTrainConfig(model=TINY, augment=AUG, steps=40, batch=2, lr=3e-3,
                               val_every=0, save_every=20)
     torch.manual_seed(cfg.seed)
-    from uncertainty.backbone import RGBDBackbone
-
     before = evaluate_backbone(RGBDBackbone(TINY), tiny_frames)
     model, hist = train_backbone(train=tiny_frames, val=tiny_frames, config=cfg,
                                  work_dir=tmp_path)
@@ -128,8 +84,6 @@ def test_backbone_training_resumes_exactly(tiny_frames, tmp_path):
 @pytest.fixture(scope="module")
 def tiny_features(tiny_frames):
     torch.manual_seed(0)
-    from uncertainty.backbone import RGBDBackbone
-
     backbone = RGBDBackbone(TINY)
     with torch.no_grad():  # a non-trivial "trained" backbone: some depth correction
         backbone.out.weight.normal_(std=0.05)
@@ -152,8 +106,6 @@ def test_tiny_head_training_reduces_its_loss(kind, tiny_features):
 
 
 def test_fine_features_are_kept_only_when_asked_and_train_a_fine_head(tiny_frames):
-    from uncertainty.backbone import RGBDBackbone
-
     torch.manual_seed(0)
     backbone = RGBDBackbone(TINY).eval()
     assert precompute_features(backbone, tiny_frames).fine is None
@@ -211,3 +163,13 @@ def test_ensemble_resume_reads_its_state_with_weights_only(tiny_features, tmp_pa
     again, hist = train_head(train=tiny_features, val=None, config=cfg, work_dir=tmp_path)
     for (k, a), b in zip(first.state_dict().items(), again.state_dict().values()):
         torch.testing.assert_close(a, b, msg=k)  # both members came from the state file
+
+
+def test_cli_rejects_an_unknown_stage_with_one_line_and_exit_1(tmp_path, capsys):
+    # Checked before any data is generated: nothing is written.
+    code = main(["--stages", "backbone,nope", "--data-dir", str(tmp_path / "data"),
+                 "--out-dir", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert err == [f"error: unknown stage 'nope'; valid: backbone, {', '.join(HEAD_KINDS)}"]
+    assert not (tmp_path / "data").exists() and not (tmp_path / "out").exists()

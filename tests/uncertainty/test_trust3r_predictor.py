@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 import torch
 
-from uncertainty.predictors import PREDICTORS, make_predictor
-from uncertainty.trust3r_predictor import (
+from datasets.training_frames import CHECK_DATA, ensure_synthetic_data, load_synthetic_frames
+from uncertainty.model_store import (
     DEFAULT_CHECKPOINT_DIR,
-    METHODS,
     CheckpointError,
-    EmbeddedPredictor,
     load_backbone,
     load_head,
     load_manifest,
     sha256_file,
 )
+from uncertainty.predictors import PREDICTORS, make_predictor
+from uncertainty.trust3r_predictor import METHODS, EmbeddedPredictor
 
 torch.set_num_threads(1)
 
@@ -33,8 +33,6 @@ def manifest():
 @pytest.fixture(scope="module")
 def check_frames(tmp_path_factory):
     """The manifest's fixed check set, regenerated (the generator is deterministic)."""
-    from uncertainty.training import CHECK_DATA, ensure_synthetic_data, load_synthetic_frames
-
     root = tmp_path_factory.mktemp("check")
     return load_synthetic_frames(ensure_synthetic_data(root, CHECK_DATA))
 

@@ -14,9 +14,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from datasets.training_frames import TEST_DATA, ensure_synthetic_data, load_synthetic_frames
 from tests.conftest import DATA_ENV, shared_data_root
 from uncertainty import uq_eval
-from uncertainty.trust3r_predictor import DEFAULT_CHECKPOINT_DIR, sha256_file
+from uncertainty.model_store import DEFAULT_CHECKPOINT_DIR, sha256_file
 from uncertainty.uq_eval import Alignment, RobustAlignConfig, Stratum, fit_alignment
 
 STRATA = [s.value for s in Stratum]
@@ -147,8 +148,6 @@ def test_image_scores_per_alignment_and_stratum():
 
 @pytest.fixture(scope="module")
 def synthetic_test_dir(tmp_path_factory):
-    from uncertainty.training import TEST_DATA, ensure_synthetic_data
-
     root = tmp_path_factory.mktemp("uq_data")
     ensure_synthetic_data(root, replace(TEST_DATA, frames=2))
     return root
@@ -213,8 +212,6 @@ def _perturbed_seed_dir(tmp_path):
 
 
 def test_trust3r_rows_average_over_the_seeds_present(synthetic_test_dir, tmp_path, caplog):
-    from uncertainty.training import TEST_DATA, ensure_synthetic_data, load_synthetic_frames
-
     folders = ensure_synthetic_data(synthetic_test_dir, replace(TEST_DATA, frames=2))
     frames = load_synthetic_frames(folders[:1], max_frames=1)
     config = uq_eval.UQEvalConfig(methods=("backbone", "trust3r"), seeds=(0, 1, 2),
@@ -250,7 +247,8 @@ def test_cli_rejects_an_unknown_method(tmp_path, capsys):
                        "--methods", "backbone,nope"])
     assert rc == 1
     err = capsys.readouterr().err
-    assert "unknown method 'nope'" in err and "trust3r" in err
+    assert err.startswith("error: unknown method 'nope'; valid: ") and "trust3r" in err
+    assert err.count("\n") == 1  # one line, no traceback
     assert not (tmp_path / "uq").exists()
 
 
