@@ -33,13 +33,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datasets.camera import TUM_DEFAULT_INTRINSICS
 from datasets.errors import DatasetError
 
 logger = logging.getLogger(__name__)
 
+# The one source of the Kinect v1 constants: the simulator below, the sensor noise
+# covariance of ``uncertainty.weights`` and the ``sensor`` predictor read them from here.
 KINECT_BASELINE_M = 0.075  # IR projector to IR camera, metres (Khoshelham & Elberink 2012)
 KINECT_IR_FOCAL_PX = 580.0  # IR camera focal length, pixels of the 640-wide image
 KINECT_DISPARITY_STEP_PX = 1.0 / 8.0  # disparity resolution, pixels
+KHOSHELHAM_AXIAL_COEFF = 1.425e-3  # 1/m: sigma_z = c z^2 (Khoshelham & Elberink 2012, eq. 9)
+# Defaults of the Gaussian point covariance the SLAM side assumes for this sensor
+# (``uncertainty.weights.sensor_covariance``): axial ``KHOSHELHAM_AXIAL_COEFF z^2`` with a
+# floor, lateral the pixel noise back-projected with the registered depth's focal length.
+KINECT_AXIAL_FLOOR_M = 1e-3  # added in quadrature so near points are not over-trusted
+KINECT_LATERAL_SIGMA_PX = 0.5  # matching / quantisation noise of a depth pixel
+KINECT_FOCAL_PX = TUM_DEFAULT_INTRINSICS.fx  # 525 px: depth registered to the colour camera
 
 
 class UnknownSensorModelError(DatasetError, KeyError):
@@ -49,10 +59,21 @@ class UnknownSensorModelError(DatasetError, KeyError):
         return str(self.args[0])
 
 
-def _as_float(x) -> np.ndarray:
-    """float32 arrays stay float32 (images); anything else becomes float64."""
+def _as_float(x) -> np.ndarray | float:
+    """float32 arrays stay float32 (images); Python scalars stay Python floats, so that
+    they do not promote a float32 partner (NEP 50); anything else becomes float64."""
+    if isinstance(x, (int, float)):
+        return float(x)
     x = np.asarray(x)
     return x if x.dtype == np.float32 else x.astype(np.float64)
+
+
+def _clip_theta(theta):
+    """Incidence angle clipped to [0, pi/2 - 1e-3] rad (the models divide by pi/2 - theta)."""
+    theta = _as_float(theta)
+    if isinstance(theta, float):
+        return min(max(theta, 0.0), np.pi / 2 - 1e-3)
+    return np.clip(theta, 0.0, np.pi / 2 - 1e-3)
 
 
 def kinect_axial_sigma(z, theta=0.0):
@@ -68,11 +89,10 @@ def kinect_axial_sigma(z, theta=0.0):
         float32 arrays, else float64 (a Python float for scalar inputs).
 
     Example:
-        >>> round(kinect_axial_sigma(2.0), 5)  # 0.0012 + 0.0019 * 1.6**2
+        >>> round(kinect_axial_sigma(2.0), 6)  # 0.0012 + 0.0019 * 1.6**2
         0.006064
     """
-    z, theta = _as_float(z), _as_float(theta)
-    theta = np.clip(theta, 0.0, np.pi / 2 - 1e-3)
+    z, theta = np.asarray(_as_float(z)), _clip_theta(theta)
     grazing = theta**2 / (np.pi / 2 - theta) ** 2
     sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2 + 0.0001 / np.sqrt(np.maximum(z, 1e-6)) * grazing
     return float(sigma) if sigma.ndim == 0 else sigma
@@ -84,7 +104,7 @@ def khoshelham_axial_sigma(z, theta=0.0):
     ``theta`` is accepted for a common signature and ignored (the model has no angle term).
     """
     z = np.asarray(z, dtype=np.float64)
-    sigma = 1.425e-3 * z**2 + 0.0 * np.asarray(theta, dtype=np.float64)
+    sigma = KHOSHELHAM_AXIAL_COEFF * z**2 + 0.0 * np.asarray(theta, dtype=np.float64)
     return float(sigma) if sigma.ndim == 0 else sigma
 
 
@@ -95,9 +115,9 @@ def kinect_lateral_sigma_px(theta):
     theta in radians (their fit is for 10-60 degrees; it is used here up to the grazing
     cut-off).
     """
-    theta = np.clip(_as_float(theta), 0.0, np.pi / 2 - 1e-3)
+    theta = _clip_theta(theta)
     sigma = 0.8 + 0.035 * theta / (np.pi / 2 - theta)
-    return float(sigma) if sigma.ndim == 0 else sigma
+    return float(sigma) if np.ndim(sigma) == 0 else sigma
 
 
 def disparity_step_depth(z, *, focal_px=KINECT_IR_FOCAL_PX, baseline_m=KINECT_BASELINE_M,
@@ -342,9 +362,13 @@ def simulate_kinect_depth(
 
 __all__ = [
     "AXIAL_SIGMA_MODELS",
+    "KHOSHELHAM_AXIAL_COEFF",
+    "KINECT_AXIAL_FLOOR_M",
     "KINECT_BASELINE_M",
     "KINECT_DISPARITY_STEP_PX",
+    "KINECT_FOCAL_PX",
     "KINECT_IR_FOCAL_PX",
+    "KINECT_LATERAL_SIGMA_PX",
     "KinectConfig",
     "SurfaceRender",
     "UnknownSensorModelError",

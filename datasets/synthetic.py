@@ -45,7 +45,7 @@ import numpy as np
 import yaml
 
 from datasets import tum
-from datasets.camera import TUM_DEPTH_SCALE, CameraIntrinsics
+from datasets.camera import TUM_DEFAULT_INTRINSICS, TUM_DEPTH_SCALE, CameraIntrinsics
 from datasets.errors import DatasetError, Trust3RError
 from datasets.sensor_model import KinectConfig, kinect_axial_sigma, simulate_kinect_depth
 from datasets.synthetic_scene import (
@@ -63,7 +63,7 @@ from datasets.synthetic_scene import (
 logger = logging.getLogger(__name__)
 
 # TUM-like colour camera of a 640 x 480 Kinect (the ROS default of the TUM benchmark).
-BASE_CAMERA = CameraIntrinsics(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
+BASE_CAMERA = TUM_DEFAULT_INTRINSICS
 
 _LISTS = {  # list file -> (image folder, first header line)
     "rgb.txt": ("rgb", "# color images"),

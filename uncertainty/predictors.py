@@ -26,6 +26,7 @@ import numpy as np
 
 from datasets.camera import unproject
 from datasets.frame import Frame
+from datasets.sensor_model import KINECT_LATERAL_SIGMA_PX
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.prediction import POINT_FIELDS, Prediction, value_violations
 
@@ -48,7 +49,7 @@ class PredictorError(UncertaintyError):
 class SensorPredictorConfig:
     min_depth: float = 0.3  # metres; closer readings are outside a Kinect v1's range
     max_depth: float = 6.0  # metres
-    sigma_px: float = 0.5  # lateral std of the depth image in pixels
+    sigma_px: float = KINECT_LATERAL_SIGMA_PX  # lateral std of the depth image in pixels
     edge_threshold: float = 0.0  # metres; >0 drops pixels whose 4-neighbour depth jump exceeds it
     # Materialise the per-pixel noise-model covariance in Prediction.cov. Off by default: the
     # `sensor` weighting scheme evaluates the same model at the matched points only, which

@@ -64,6 +64,12 @@ from types import MappingProxyType
 
 import numpy as np
 
+from datasets.sensor_model import (
+    KHOSHELHAM_AXIAL_COEFF,
+    KINECT_AXIAL_FLOOR_M,
+    KINECT_FOCAL_PX,
+    KINECT_LATERAL_SIGMA_PX,
+)
 from uncertainty import niw
 from uncertainty.errors import UncertaintyError, UnknownNameError
 from uncertainty.prediction import POINT_FIELDS
@@ -397,10 +403,10 @@ def _axial_rows(points: np.ndarray, cov: np.ndarray, *, sigma_floor: float, f: f
 def sensor_covariance(
     points: np.ndarray,
     *,
-    f: float = 525.0,
-    sigma_px: float = 0.5,
-    axial_coeff: float = 1.425e-3,
-    axial_floor: float = 1e-3,
+    f: float = KINECT_FOCAL_PX,
+    sigma_px: float = KINECT_LATERAL_SIGMA_PX,
+    axial_coeff: float = KHOSHELHAM_AXIAL_COEFF,
+    axial_floor: float = KINECT_AXIAL_FLOOR_M,
 ) -> np.ndarray:
     """Depth-camera (Kinect-like) noise covariance of back-projected points, (*, 3, 3) m^2.
 
@@ -418,6 +424,7 @@ def sensor_covariance(
         sigma_px: lateral (matching / quantisation) noise, pixels.
         axial_coeff: 1/m, Khoshelham & Elberink's 1.425e-3.
         axial_floor: metres, added in quadrature so near points are not over-trusted.
+        The defaults are the Kinect constants of ``datasets.sensor_model`` (one source).
 
     Returns:
         (*, 3, 3) float64 in the same camera frame; NaN where the point is non-finite or
@@ -671,7 +678,7 @@ _NIW_OPTIONS = {"variant": "paper", "sigma_floor": 0.0}
 FULL_SIGMA_FLOOR = 0.01
 #: Options of the ray-aligned schemes: the ``sensor`` scheme's lateral model (f, sigma_px)
 #: and a 1 mm regularising floor (not tuned).
-_AXIAL_OPTIONS = {"sigma_floor": 0.001, "f": 525.0, "sigma_px": 0.5}
+_AXIAL_OPTIONS = {"sigma_floor": 0.001, "f": KINECT_FOCAL_PX, "sigma_px": KINECT_LATERAL_SIGMA_PX}
 SCHEMES: Mapping[str, Scheme] = MappingProxyType(
     {
         s.name: s
@@ -681,7 +688,8 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
             Scheme(
                 "sensor",
                 ("points",),
-                {"f": 525.0, "sigma_px": 0.5, "axial_coeff": 1.425e-3, "axial_floor": 1e-3,
+                {"f": KINECT_FOCAL_PX, "sigma_px": KINECT_LATERAL_SIGMA_PX,
+                 "axial_coeff": KHOSHELHAM_AXIAL_COEFF, "axial_floor": KINECT_AXIAL_FLOOR_M,
                  "use_cov": False},
                 _sensor,
             ),

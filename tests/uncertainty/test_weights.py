@@ -225,6 +225,28 @@ def test_sensor_covariance_eigenstructure():
     assert np.all(np.isnan(bad))
 
 
+def test_sensor_covariance_defaults_are_the_kinect_model_of_datasets():
+    """Default sensor_covariance = Khoshelham & Elberink's 1.425e-3 z^2 axial sigma with a
+    1 mm floor and 0.5 px lateral noise at TUM's 525 px focal length, written out here; the
+    ``sensor`` scheme and predictor use the same constants of ``datasets.sensor_model``."""
+    from datasets import sensor_model as sm
+    from uncertainty.predictors import SensorPredictorConfig
+
+    p = np.array([0.4, -0.3, 2.0])
+    C = W.sensor_covariance(p[None])[0]
+    ray = p / np.linalg.norm(p)
+    sa2 = (1.425e-3 * 2.0**2) ** 2 + 1e-3**2
+    sl2 = (2.0 * 0.5 / 525.0) ** 2
+    np.testing.assert_allclose(C, sl2 * np.eye(3) + (sa2 - sl2) * np.outer(ray, ray),
+                               rtol=1e-12)
+    opts = W.SCHEMES["sensor"].options
+    assert (opts["f"], opts["sigma_px"], opts["axial_coeff"], opts["axial_floor"]) == (
+        sm.KINECT_FOCAL_PX, sm.KINECT_LATERAL_SIGMA_PX, sm.KHOSHELHAM_AXIAL_COEFF,
+        sm.KINECT_AXIAL_FLOOR_M)
+    assert SensorPredictorConfig().sigma_px == sm.KINECT_LATERAL_SIGMA_PX
+    assert sm.khoshelham_axial_sigma(2.0) == pytest.approx(1.425e-3 * 2.0**2)
+
+
 def test_sensor_scheme_and_hetero_equal_inverse_of_fused_covariance():
     rng = np.random.default_rng(11)
     pp, pq, R = _niw_pred(rng, 40), _niw_pred(rng, 40), _rot(12)
