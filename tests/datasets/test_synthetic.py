@@ -1,8 +1,10 @@
-"""Tests of the synthetic sequence generator, its scene renderer and its Kinect model.
+"""Tests of the synthetic sequence generator and its scene renderer (the Kinect model
+itself is tested in ``test_sensor_model.py``).
 
 References are independent of the generator: the TUM reader (``datasets.tum``) for the
 folder, pinhole reprojection with the written poses for geometry, the published model
-numbers for the sensor, finite differences of the written poses for speeds.
+numbers for the sensor depth of a generated sequence, finite differences of the written
+poses for speeds.
 """
 
 from __future__ import annotations
@@ -17,16 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from datasets import tum
 from datasets.errors import DatasetError
-from datasets.sensor_model import (
-    KinectConfig,
-    SurfaceRender,
-    UnknownSensorModelError,
-    disparity_step_depth,
-    khoshelham_axial_sigma,
-    kinect_axial_sigma,
-    kinect_lateral_sigma_px,
-    simulate_kinect_depth,
-)
+from datasets.sensor_model import kinect_axial_sigma
 from datasets.synthetic import SyntheticConfig, generate_sequence, main, plan_sequence
 from datasets.synthetic_scene import Material, SceneRenderer
 
@@ -241,91 +234,6 @@ def test_short_sequence_is_speed_limited_too():
     plan = plan_sequence(frames=60, seed=2, config=SMALL)
     lin, ang = _speeds(plan.gt_times, plan.poses(plan.gt_times))
     assert lin.max() <= 0.6 and ang.max() <= 60.0
-
-
-# --------------------------------------------------------------------------- sensor model
-
-
-def test_published_model_numbers():
-    # Nguyen et al. 2012 eq. 2 at theta = 0, and the angle term's growth.
-    assert kinect_axial_sigma(1.0) == pytest.approx(0.0012 + 0.0019 * 0.36)
-    # At 80 deg: theta / (pi/2 - theta) = 8 exactly.
-    assert kinect_axial_sigma(2.0, np.radians(80)) == pytest.approx(
-        0.0012 + 0.0019 * 1.6**2 + 0.0001 / math.sqrt(2.0) * 64.0)
-    np.testing.assert_allclose(kinect_axial_sigma(np.array([1.0, 3.0])),
-                               [0.001884, 0.0012 + 0.0019 * 2.6**2])
-    # Khoshelham & Elberink 2012: about 4 cm random error at the 5 m maximum range.
-    assert khoshelham_axial_sigma(5.0) == pytest.approx(0.0356, abs=5e-4)
-    assert kinect_lateral_sigma_px(0.0) == pytest.approx(0.8)
-    # One 1/8-px disparity step at 2 m with f = 580 px, b = 7.5 cm: 4/(580*0.075)/8 m.
-    assert disparity_step_depth(2.0) == pytest.approx(4.0 / (580 * 0.075) / 8)
-
-
-def _surfaces(z, shape=(200, 250), **over) -> SurfaceRender:
-    full = np.full(shape, z, np.float32)
-    fields = dict(depth=full, cos_incidence=np.ones(shape, np.float32), depth_behind=full,
-                  cos_behind=np.ones(shape, np.float32), projector_lit=np.ones(shape, bool),
-                  ir_dropout_prob=np.zeros(shape, np.float32), glossy=np.zeros(shape, bool),
-                  transparent=np.zeros(shape, bool))
-    fields.update(over)
-    return SurfaceRender(**fields)
-
-
-@pytest.mark.parametrize("z", [0.8, 1.6, 2.4, 3.2, 4.0])
-def test_fronto_parallel_plane_noise_matches_model_and_is_disparity_quantised(z):
-    cfg = KinectConfig()
-    d = simulate_kinect_depth(_surfaces(z), config=cfg, rng=np.random.default_rng(1))
-    valid = d[d > 0].astype(np.float64)
-    assert valid.size > 0.99 * d.size
-    assert np.std(valid) == pytest.approx(kinect_axial_sigma(z), rel=0.08)
-    assert abs(np.mean(valid) - z) < 0.2 * kinect_axial_sigma(z)
-    steps = cfg.ir_focal_px * cfg.baseline_m / valid / cfg.disparity_step_px
-    np.testing.assert_allclose(steps, np.rint(steps), atol=2e-3)
-
-
-def test_sensor_holes_range_grazing_shadow_and_material_rates():
-    cfg, rng = KinectConfig(), np.random.default_rng(2)
-    for z in (0.3, 6.0):
-        assert not simulate_kinect_depth(_surfaces(z), config=cfg, rng=rng).any()
-    shape = (200, 250)
-    grazing = np.full(shape, np.cos(np.radians(85)), np.float32)
-    assert not simulate_kinect_depth(_surfaces(2.0, cos_incidence=grazing, cos_behind=grazing),
-                                     config=cfg, rng=rng).any()
-    shadow = np.zeros(shape, bool)
-    assert not simulate_kinect_depth(_surfaces(2.0, projector_lit=shadow), config=cfg,
-                                     rng=rng).any()
-    dark = np.full(shape, 0.9, np.float32)
-    d = simulate_kinect_depth(_surfaces(2.0, ir_dropout_prob=dark), config=cfg, rng=rng)
-    assert (d > 0).mean() == pytest.approx(0.1, abs=0.02)
-    glossy = np.ones(shape, bool)
-    d = simulate_kinect_depth(_surfaces(2.0, glossy=glossy), config=cfg, rng=rng)
-    corrupted = (d == 0) | (np.abs(d - 2.0) > 0.1)
-    assert corrupted.mean() == pytest.approx(cfg.glossy_corrupt_prob, abs=0.03)
-    # Glass at 1 m in front of a wall at 3 m (no flying pixels between the two returns).
-    glass = _surfaces(1.0, depth_behind=np.full(shape, 3.0, np.float32),
-                      transparent=np.ones(shape, bool))
-    d = simulate_kinect_depth(glass, config=KinectConfig(flying_pixel_prob=0.0), rng=rng)
-    assert np.mean(np.abs(d - 3.0) < 0.2) == pytest.approx(cfg.transparent_see_through_prob,
-                                                           abs=0.03)
-    assert np.mean(d == 0) == pytest.approx(cfg.transparent_hole_prob, abs=0.03)
-
-
-def test_flying_pixels_lie_between_foreground_and_background():
-    shape = (100, 100)
-    z = np.full(shape, 3.0, np.float32)
-    z[:, :50] = 1.0
-    cfg = KinectConfig(lateral_noise=False)
-    d = simulate_kinect_depth(_surfaces(0.0, shape, depth=z, depth_behind=z), config=cfg,
-                              rng=np.random.default_rng(3))
-    edge = d[:, 49:51]
-    between = (edge > 1.1) & (edge < 2.9)
-    assert 0.2 < between.mean() < 0.8
-    assert not ((d[:, :45] > 1.1) & (d[:, :45] < 2.9)).any()
-
-
-def test_unknown_noise_model_lists_valid_names():
-    with pytest.raises(UnknownSensorModelError, match="khoshelham2012, nguyen2012"):
-        KinectConfig(axial_model="kinect2")
 
 
 # --------------------------------------------------------------------------- rendering
