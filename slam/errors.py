@@ -121,3 +121,29 @@ def check_type(obj, name: str, cls: type) -> None:
     if not isinstance(value, cls):
         raise ConfigError(f"{_where(obj, name)}: {type(value).__name__} value {value!r} "
                           f"(must be a {cls.__name__})")
+
+
+def check_enum(obj, name: str, enum_cls: type, *, optional: bool = False) -> None:
+    """``obj.name`` is a member of the ``str``-valued Enum ``enum_cls`` or one of its values
+    (or None with ``optional``); a value is replaced by its member.
+
+    The replacement uses ``object.__setattr__``, so it works in a frozen dataclass's
+    ``__post_init__``; ``config.robust == "huber"`` keeps working for a ``StrEnum``. Anything
+    else raises ``ConfigNameError`` listing the valid values, e.g.
+    ``FrontendConfig.robust: unknown 'tukey'; valid: ('huber', 'cauchy', 'none')``.
+    """
+    value = getattr(obj, name)
+    if isinstance(value, enum_cls) or (value is None and optional):
+        return
+    member = None
+    if isinstance(value, str):
+        try:
+            member = enum_cls(value)
+        except ValueError:
+            pass
+    if member is None:
+        values = [m.value for m in enum_cls]
+        # Without None the list reads as check_choice's: valid: ('dense', 'between').
+        shown = ", ".join(repr(v) for v in values) + " or None" if optional else None
+        raise ConfigNameError(_where(obj, name), value, values + [None] * optional, shown)
+    object.__setattr__(obj, name, member)
