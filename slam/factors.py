@@ -23,6 +23,8 @@ robust cost; when it linearises, residual rows and Jacobian rows are scaled by `
 with ``w = rho'(d) / d`` from the current residual, so the Gauss-Newton gradient equals the
 gradient of the robust cost. A kernel on the 3M-stacked unit noise model itself would
 reweight the whole edge with a single weight; per-point IRLS down-weights single bad points.
+Kernels, their weights and the whitening are ``uncertainty.robust``'s (``RobustKernel``,
+``robust_weight`` and ``robust_loss`` are re-exported here).
 
 ``scale`` deflates the information of the edge: per-point terms of a dense pointmap are not
 independent (mean-field predictions, neighbouring pixels share their errors), so summing
@@ -34,7 +36,6 @@ which is the per-point statistical model; the deflation only multiplies the tota
 from __future__ import annotations
 
 import logging
-from enum import Enum
 
 import gtsam
 import numpy as np
@@ -42,13 +43,23 @@ import numpy as np
 from slam.errors import SlamError
 from slam.geometry import se3_exp, se3_inv
 from slam.types import Correspondences
+from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.robust import (  # RobustKernel, robust_weight, robust_loss: re-exported
+    RobustKernel,
+    check_information,
+    gtsam_robust,
+    resolve_kernel,
+    robust_loss,
+    robust_weight,
+    whiten,
+    whiten_jacobian,
+)
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "RobustKernel",
     "DensePairResidual",
-    "resolve_robust",
     "robust_weight",
     "robust_loss",
     "dense_pair_factor",
@@ -60,51 +71,13 @@ __all__ = [
 ]
 
 
-class RobustKernel(str, Enum):
-    """M-estimators available for per-point and per-edge robustness (GTSAM definitions)."""
-
-    HUBER = "huber"
-    CAUCHY = "cauchy"
-
-
-def resolve_robust(name: str | RobustKernel | None) -> RobustKernel | None:
-    """Map a kernel name ("huber", "cauchy") or None to a ``RobustKernel`` (or None)."""
-    if name is None or isinstance(name, RobustKernel):
-        return name
+def _kernel(name: str | RobustKernel | None) -> RobustKernel | None:
+    """``uncertainty.robust.resolve_kernel`` with this room's error; "none" -> None."""
     try:
-        return RobustKernel(str(name).lower())
-    except ValueError:
-        valid = ", ".join(repr(k.value) for k in RobustKernel)
-        raise SlamError(f"unknown robust kernel {name!r}; valid: {valid} or None") from None
-
-
-def robust_weight(kernel: RobustKernel | None, d: np.ndarray, k: float) -> np.ndarray:
-    """IRLS weight ``w(d) = rho'(d) / d`` of distances ``d >= 0`` (any shape), kernel width k.
-
-    Same definitions as ``gtsam.noiseModel.mEstimator.{Huber, Cauchy}.weight``.
-    """
-    d = np.asarray(d, dtype=np.float64)
-    if kernel is None:
-        return np.ones_like(d)
-    if kernel is RobustKernel.HUBER:
-        return np.where(d <= k, 1.0, k / np.maximum(d, k))
-    return 1.0 / (1.0 + (d / k) ** 2)
-
-
-def robust_loss(kernel: RobustKernel | None, d: np.ndarray, k: float) -> np.ndarray:
-    """Robust cost ``rho(d)`` with ``rho(d) ~ d^2 / 2`` near 0 (GTSAM's ``mEstimator.loss``)."""
-    d = np.asarray(d, dtype=np.float64)
-    if kernel is None:
-        return 0.5 * d**2
-    if kernel is RobustKernel.HUBER:
-        return np.where(d <= k, 0.5 * d**2, k * d - 0.5 * k**2)
-    return 0.5 * k**2 * np.log1p((d / k) ** 2)
-
-
-def _gtsam_kernel(kernel: RobustKernel, k: float) -> gtsam.noiseModel.mEstimator.Base:
-    if kernel is RobustKernel.HUBER:
-        return gtsam.noiseModel.mEstimator.Huber.Create(k)
-    return gtsam.noiseModel.mEstimator.Cauchy.Create(k)
+        kernel = resolve_kernel(name)
+    except UnknownNameError as err:
+        raise SlamError(str(err)) from None
+    return None if kernel is RobustKernel.NONE else kernel
 
 
 def _check_corr(corr: Correspondences) -> None:
@@ -170,10 +143,10 @@ class DensePairResidual:
         self.p_j = np.ascontiguousarray(corr.p_j, dtype=np.float64)
         self.q_i = np.ascontiguousarray(corr.q_i, dtype=np.float64)
         self.sqrt_info = np.ascontiguousarray(corr.sqrt_info, dtype=np.float64)
-        self.robust = resolve_robust(robust)
+        self.robust = _kernel(robust)
         self.k = _check_positive("k", k)
         self.scale = _check_positive("scale", scale)
-        self.edge_robust = resolve_robust(edge_robust)
+        self.edge_robust = _kernel(edge_robust)
         self.edge_k = _check_positive("edge_k", edge_k)
         self.cost_min = 0.0
         if self.edge_robust is not None:
@@ -193,7 +166,7 @@ class DensePairResidual:
         """Per-point whitened residuals e (M, 3), transformed points y (M, 3), d (M,)."""
         R, t = T_i_j[:3, :3], T_i_j[:3, 3]
         y = self.p_j @ R.T + t
-        e = np.einsum("mab,mb->ma", self.sqrt_info, y - self.q_i)
+        e = whiten(self.sqrt_info, y - self.q_i)
         d = np.sqrt(np.einsum("ma,ma->m", e, e))
         return e, y, d
 
@@ -214,7 +187,7 @@ class DensePairResidual:
 
     def _jacobian_j(self, R_i_j: np.ndarray) -> np.ndarray:
         """(M, 3, 6) whitened ``sqrt_info R_i_j [-[p]x, I]`` (also d/dxi of T_i_j)."""
-        SR = self.sqrt_info @ R_i_j
+        SR = whiten_jacobian(self.sqrt_info, R_i_j)
         # Row a of A [p]x is cross(A[a], p), so the rows of -SR [p]x are cross(p, SR[a]).
         return np.concatenate([np.cross(self.p_j[:, None, :], SR), SR], axis=2)
 
@@ -376,23 +349,14 @@ def between_summary_factor(
         robust, k: optional kernel on the 6-DoF whitened error (``noiseModel.Robust``).
     """
     T_i_j = _check_pose("T_i_j", T_i_j)
-    info = np.asarray(info, dtype=np.float64)
-    if info.shape != (6, 6) or not np.all(np.isfinite(info)):
-        raise SlamError(f"info: expected a finite (6, 6) matrix, got shape {info.shape}")
-    if not np.allclose(info, info.T, rtol=1e-8, atol=1e-12 * np.abs(info).max()):
-        raise SlamError("info: expected a symmetric matrix")
-    info = 0.5 * (info + info.T)
     try:
-        np.linalg.cholesky(info)
-    except np.linalg.LinAlgError:
-        eig = np.linalg.eigvalsh(info)
-        raise SlamError(f"info: expected positive definite, eigenvalues {eig}") from None
-    noise = gtsam.noiseModel.Gaussian.Information(info)
-    kernel = resolve_robust(robust)
+        info = check_information(info, shapes=((6, 6),), sym_tol=1e-8, name="info")
+    except UncertaintyError as err:
+        raise SlamError(str(err)) from None
+    kernel = _kernel(robust)
     if kernel is not None:
-        noise = gtsam.noiseModel.Robust.Create(
-            _gtsam_kernel(kernel, _check_positive("k", k)), noise
-        )
+        k = _check_positive("k", k)
+    noise = gtsam_robust(gtsam.noiseModel.Gaussian.Information(info), kernel, k)
     return gtsam.BetweenFactorPose3(key_i, key_j, gtsam.Pose3(T_i_j), noise)
 
 

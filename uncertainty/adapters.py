@@ -18,34 +18,20 @@ import logging
 
 import numpy as np
 
-from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.errors import UncertaintyError
+from uncertainty.robust import (
+    DEFAULT_K,
+    RobustKernel,
+    check_information,
+    check_kernel_width,
+    gtsam_robust,
+)
 
 logger = logging.getLogger(__name__)
 
-#: Robust kernels and their default thresholds (in whitened units, i.e. sigmas): the
-#: usual 95 %-efficiency constants under Gaussian noise (Huber 1.345, Cauchy 2.3849).
-ROBUST_KERNELS: dict[str, float] = {"huber": 1.345, "cauchy": 2.3849}
-
-
-def _check_information(info: np.ndarray) -> np.ndarray:
-    info = np.asarray(info, dtype=np.float64)
-    if info.shape not in ((3, 3), (6, 6)):
-        raise UncertaintyError(f"information: expected shape (3, 3) or (6, 6), got {info.shape}")
-    if not np.all(np.isfinite(info)):
-        raise UncertaintyError("information: must be finite")
-    asym = float(np.max(np.abs(info - info.T)))
-    scale = float(np.max(np.abs(info)))
-    if asym > 1e-9 * max(scale, 1e-300):
-        raise UncertaintyError(f"information: must be symmetric, max |info - info^T| = {asym:.3g}")
-    try:
-        np.linalg.cholesky(info)
-    except np.linalg.LinAlgError:
-        eig = np.linalg.eigvalsh(info)
-        raise UncertaintyError(
-            f"information: must be positive definite (a zero-weight pair has no noise "
-            f"model; drop it instead); smallest eigenvalue {eig[0]:.3g}"
-        ) from None
-    return 0.5 * (info + info.T)
+#: Robust kernels and their default widths in whitened units (``uncertainty.robust.DEFAULT_K``,
+#: keyed by ``RobustKernel``, a ``str``: ``ROBUST_KERNELS["huber"]`` works).
+ROBUST_KERNELS: dict[RobustKernel, float] = DEFAULT_K
 
 
 def gtsam_noise_model(info: np.ndarray, robust: str | None = None, k: float | None = None):
@@ -56,29 +42,22 @@ def gtsam_noise_model(info: np.ndarray, robust: str | None = None, k: float | No
             units squared; for a point residual m^-2; for a pose GTSAM's tangent order
             [rotation, translation]). A pair's ``WeightResult.info[k]``, or a
             ``Constraint.info``.
-        robust: None, "huber" or "cauchy" (``ROBUST_KERNELS``); unknown names raise
-            ``UnknownNameError`` listing them.
+        robust: None, "huber" or "cauchy" (``ROBUST_KERNELS``; "none" is None); unknown
+            names raise ``UnknownNameError`` listing them.
         k: kernel threshold in whitened units; default ``ROBUST_KERNELS[robust]``.
 
     Returns:
         ``gtsam.noiseModel.Gaussian.Information(info)``, whose ``whiten(r)`` is ``U r`` with
         U^T U = info (the ``sqrt_info`` convention); wrapped in
-        ``gtsam.noiseModel.Robust`` with ``mEstimator.Huber`` / ``Cauchy`` if asked.
+        ``gtsam.noiseModel.Robust`` with ``mEstimator.Huber`` / ``Cauchy`` if asked
+        (``uncertainty.robust.gtsam_robust``).
     """
-    info = _check_information(info)
-    if robust is not None and robust not in ROBUST_KERNELS:
-        raise UnknownNameError("robust kernel", robust, ROBUST_KERNELS)
-    if k is not None and not (np.isfinite(k) and k > 0):
-        raise UncertaintyError(f"robust kernel threshold k: must be finite and > 0, got {k!r}")
+    info = check_information(info)
+    if k is not None:
+        check_kernel_width(k)
     import gtsam  # lazy: the rest of the uncertainty room is numpy-only
 
-    base = gtsam.noiseModel.Gaussian.Information(info)
-    if robust is None:
-        return base
-    threshold = float(ROBUST_KERNELS[robust] if k is None else k)
-    kernel_cls = {"huber": gtsam.noiseModel.mEstimator.Huber,
-                  "cauchy": gtsam.noiseModel.mEstimator.Cauchy}[robust]
-    return gtsam.noiseModel.Robust.Create(kernel_cls.Create(threshold), base)
+    return gtsam_robust(gtsam.noiseModel.Gaussian.Information(info), robust, k)
 
 
 def mast3r_slam_weight_map(

@@ -16,13 +16,12 @@ from slam.factors import (
     dense_pair_factor,
     gauss_newton_information,
     per_point_factors,
-    resolve_robust,
-    robust_loss,
     robust_weight,
     subsample_correspondences,
 )
 from slam.geometry import se3_exp, se3_inv, transform
 from slam.types import Correspondences
+from uncertainty.robust import resolve_kernel
 
 KI, KJ = gtsam.symbol("x", 0), gtsam.symbol("x", 1)
 
@@ -65,19 +64,19 @@ def rng():
     return np.random.default_rng(12345)
 
 
-def test_robust_kernels_match_gtsam_mestimators():
-    d = np.array([0.0, 0.3, 0.99, 1.0, 1.7, 5.0, 40.0])
-    k = 1.3
-    refs = {
-        "huber": gtsam.noiseModel.mEstimator.Huber.Create(k),
-        "cauchy": gtsam.noiseModel.mEstimator.Cauchy.Create(k),
-    }
-    for name, ref in refs.items():
-        kernel = resolve_robust(name)
-        np.testing.assert_allclose(robust_weight(kernel, d, k), [ref.weight(x) for x in d], 1e-12)
-        np.testing.assert_allclose(robust_loss(kernel, d, k), [ref.loss(x) for x in d], 1e-12)
-    with pytest.raises(SlamError, match="valid: 'huber', 'cauchy'"):
-        resolve_robust("tukey")
+def test_unknown_kernel_is_a_slam_error_and_none_means_no_kernel(rng):
+    """The kernels themselves are tested against GTSAM in tests/uncertainty/test_robust.py."""
+    corr = make_corr(rng, np.eye(4), 10)
+    for where in ("robust", "edge_robust"):
+        with pytest.raises(SlamError, match="unknown robust kernel 'tukey'; valid: cauchy, huber"):
+            dense_pair_factor(KI, KJ, corr, **{where: "tukey"})
+    with pytest.raises(SlamError, match="unknown robust kernel 'tukey'"):
+        between_summary_factor(KI, KJ, np.eye(4), np.eye(6), robust="tukey")
+    # "none" is no kernel: no edge minimisation (no T_i_j_ref needed), the plain cost.
+    T_w_j = random_pose(rng, 0.01, 0.01)
+    plain = dense_pair_factor(KI, KJ, corr).error(values_of(np.eye(4), T_w_j))
+    named = dense_pair_factor(KI, KJ, corr, robust="none", edge_robust="none")
+    assert named.error(values_of(np.eye(4), T_w_j)) == plain
 
 
 @pytest.mark.parametrize("robust", [None, "huber", "cauchy"])
@@ -117,7 +116,7 @@ def test_jacobians_match_gtsam_numerical_derivative(rng, robust):
     A, e = linearized(custom_factor(KI, KJ, model), T_w_i, T_w_j)
     # IRLS: rows of residual and Jacobian scaled by sqrt(w_k) at the linearisation point.
     e0 = whitened(P_i, P_j).reshape(-1, 3)
-    w = robust_weight(resolve_robust(robust), np.linalg.norm(e0, axis=1) / np.sqrt(scale), 1.5)
+    w = robust_weight(resolve_kernel(robust), np.linalg.norm(e0, axis=1) / np.sqrt(scale), 1.5)
     sw = np.repeat(np.sqrt(w), 3)[:, None]
     np.testing.assert_allclose(e, sw[:, 0] * e0.reshape(-1), rtol=1e-12, atol=1e-12)
     scale_J = np.abs(num_i).max()

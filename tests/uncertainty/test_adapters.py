@@ -58,6 +58,13 @@ def test_robust_wrapping_uses_requested_kernel(robust, k):
     np.testing.assert_allclose(model.noise().whiten(np.ones(3)), [2.0, 3.0, 4.0])
 
 
+def test_no_kernel_gives_the_gaussian_model():
+    for robust in (None, "none"):
+        model = adapters.gtsam_noise_model(np.diag([4.0, 9.0, 16.0]), robust=robust)
+        assert not isinstance(model, gtsam.noiseModel.Robust)
+        np.testing.assert_allclose(model.whiten(np.ones(3)), [2.0, 3.0, 4.0])
+
+
 def test_noise_model_rejects_bad_information():
     with pytest.raises(UncertaintyError, match="positive definite"):
         adapters.gtsam_noise_model(np.zeros((3, 3)))
@@ -67,6 +74,8 @@ def test_noise_model_rejects_bad_information():
         adapters.gtsam_noise_model(np.array([[1.0, 0.5, 0], [0, 1, 0], [0, 0, 1]]))
     with pytest.raises(UnknownNameError, match="cauchy, huber"):
         adapters.gtsam_noise_model(np.eye(3), robust="tukey")
+    with pytest.raises(UncertaintyError, match="width k"):
+        adapters.gtsam_noise_model(np.eye(3), robust="huber", k=0.0)
 
 
 def test_mast3r_slam_weight_map_layout():
