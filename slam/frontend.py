@@ -24,6 +24,7 @@ Tangent vectors follow GTSAM: ``xi = [omega, v]``, right perturbation ``T <- T e
 
 from __future__ import annotations
 
+import enum
 import logging
 from dataclasses import dataclass, field, replace
 
@@ -34,25 +35,42 @@ from slam.errors import (
     ConfigError,
     ConfigNameError,
     check_bool,
-    check_choice,
+    check_enum,
     check_int,
     check_real,
 )
 from slam.geometry import orthonormalize, pose_distance, se3_exp, se3_inv, skew
 from slam.types import Correspondences
 from uncertainty import weights as uweights
-from uncertainty.errors import UncertaintyError, UnknownNameError
+from uncertainty.errors import UncertaintyError
 from uncertainty.prediction import Prediction
+from uncertainty.robust import RobustKernel, information_norm, robust_weight, sqrt_information
 
 log = logging.getLogger(__name__)
 
 
+class HoleFills(enum.StrEnum):
+    """``FrontendConfig.hole_fills``: what tracking does with points a learned predictor put
+    into sensor depth holes (valid but not measured)."""
+
+    MASK = "mask"  # left out of tracking and keypoint lifting
+    USE = "use"  # kept
+
+
+class SparseMode(enum.StrEnum):
+    """``FrontendConfig.sparse``: when the ORB + PnP-RANSAC initialisation runs."""
+
+    AUTO = "auto"  # after a failed or unexpectedly large dense alignment
+    ALWAYS = "always"  # on every frame
+    OFF = "off"
+
+
 #: Values of ``FrontendConfig.hole_fills``.
-HOLE_FILL_MODES: tuple[str, ...] = ("mask", "use")
+HOLE_FILL_MODES: tuple[str, ...] = tuple(m.value for m in HoleFills)
 #: Values of ``FrontendConfig.robust`` (IRLS kernel of the dense alignment).
-ROBUST_KERNELS: tuple[str, ...] = ("huber", "cauchy", "none")
+ROBUST_KERNELS: tuple[str, ...] = tuple(m.value for m in RobustKernel)
 #: Values of ``FrontendConfig.sparse`` (when the ORB + PnP initialisation runs).
-SPARSE_MODES: tuple[str, ...] = ("auto", "always", "off")
+SPARSE_MODES: tuple[str, ...] = tuple(m.value for m in SparseMode)
 
 
 @dataclass(frozen=True)
@@ -102,8 +120,9 @@ class FrontendConfig:
     info_sigma_ref: float = 0.01  # metres (uniform's sigma0; tangent_sigma is relative to it)
     # Points a learned predictor put into sensor depth holes (valid but not measured):
     # "mask" leaves them out of tracking and keypoint lifting, "use" keeps them.
-    hole_fills: str = "mask"
-    robust: str = "huber"  # "huber" | "cauchy" | "none": IRLS on the whitened residual norm
+    hole_fills: HoleFills = HoleFills.MASK
+    # IRLS kernel on the whitened residual norm ("huber" | "cauchy" | "none")
+    robust: RobustKernel = RobustKernel.HUBER
     robust_k: float = 1.345  # in units of the robust (MAD) scale of the whitened norms
     min_depth: float = 0.3  # metres
     min_inliers: int = 150  # fewer associated inliers means tracking failure
@@ -118,7 +137,7 @@ class FrontendConfig:
     orb_features: int = 500
     pnp_reprojection_px: float = 3.0
     pnp_min_inliers: int = 25
-    sparse: str = "auto"  # "auto" | "always" (PnP on every frame) | "off"
+    sparse: SparseMode = SparseMode.AUTO  # "auto" | "always" (PnP on every frame) | "off"
     sparse_trigger_m: float = 0.01  # dense moved further from the motion model: check PnP
     sparse_trigger_deg: float = 1.0
     sparse_disagreement_m: float = 0.005  # sparse vs dense poses further apart: try both
@@ -137,8 +156,9 @@ class FrontendConfig:
                      "sparse_trigger_m", "sparse_trigger_deg", "sparse_disagreement_m",
                      "sparse_disagreement_deg"):
             check_real(self, name, ge=0)
-        check_choice(self, "hole_fills", HOLE_FILL_MODES)
-        check_choice(self, "robust", ROBUST_KERNELS)
+        # String options become their Enum members (plain strings are accepted).
+        check_enum(self, "hole_fills", HoleFills)
+        check_enum(self, "robust", RobustKernel)
         check_real(self, "robust_k", gt=0)
         check_int(self, "min_inliers", ge=1)
         for name in ("min_inlier_fraction", "kf_min_overlap"):
@@ -147,7 +167,7 @@ class FrontendConfig:
         check_int(self, "orb_features", ge=1)
         check_real(self, "pnp_reprojection_px", gt=0)
         check_int(self, "pnp_min_inliers", ge=1)
-        check_choice(self, "sparse", SPARSE_MODES)
+        check_enum(self, "sparse", SparseMode)
 
     def _check_scheme_options(self) -> None:
         """``scheme_options``: a tuple of (name, value) pairs, each name an option of some
@@ -237,6 +257,98 @@ class TrackResult:
     ok: bool
     used_sparse: bool = False
     overlap: float = 0.0
+
+
+# ----------------------------------------------------- one Gauss-Newton step of the tracker
+# ``Tracker._linearise`` = ``_associate`` (pairs) -> ``_weigh`` (information) -> ``_solve``.
+
+
+@dataclass(frozen=True)
+class LevelSamples:
+    """Frame-j pixels of one pyramid level (fixed over the level's iterations).
+
+    Attributes:
+        v, u: (N,) int64 pixel rows and columns at the tracking resolution.
+        p: (N, 3) float64 points, metres, frame j.
+        n: (N, 3) float64 unit normals facing the camera, frame j; 0 where undefined.
+        has_n: (N,) bool, the normal is defined.
+        fields: the Prediction's per-point fields at the pixels (``Prediction.sample``).
+    """
+
+    v: np.ndarray
+    u: np.ndarray
+    p: np.ndarray
+    n: np.ndarray
+    has_n: np.ndarray
+    fields: dict
+
+
+@dataclass(frozen=True)
+class Association:
+    """The K samples that passed the association gates at one pose estimate.
+
+    Attributes:
+        idx: (K,) int64 indices into the level's ``LevelSamples``.
+        p: (K, 3) float64 frame-j points, metres.
+        y: (K, 3) float64 ``T_i_j p``, metres, keyframe frame.
+        r: (K, 3) float64 residuals ``y - q`` (q: the keyframe point looked up), metres.
+        n_i: (K, 3) float64 keyframe unit normals at the pairs.
+        v_i, u_i: (K,) int64 keyframe pixel of each pair (nearest to the projection).
+        n_samples: N, samples of the level (valid, in front of ``min_depth``).
+        overlap: fraction of the N samples projecting onto valid keyframe depth.
+    """
+
+    idx: np.ndarray
+    p: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    n_i: np.ndarray
+    v_i: np.ndarray
+    u_i: np.ndarray
+    n_samples: int
+    overlap: float
+
+
+@dataclass(frozen=True)
+class WeightedPairs:
+    """The K' pairs with a usable information matrix, robust weights applied.
+
+    Attributes:
+        p, y, r: (K', 3) float64 as in ``Association``.
+        info: (K', 3, 3) float64 information of ``r``, m^-2, IRLS weight included.
+        info_r: (K', 3) float64 ``info @ r``, 1/m.
+    """
+
+    p: np.ndarray
+    y: np.ndarray
+    r: np.ndarray
+    info: np.ndarray
+    info_r: np.ndarray
+
+
+@dataclass(frozen=True)
+class LinearSystem:
+    """Gauss-Newton normal equations of the alignment at one pose estimate.
+
+    Attributes:
+        H: (6, 6) float64 ``sum J^T W J``, GTSAM order [omega (rad), v (m)].
+        b: (6,) float64 ``sum J^T W r``.
+        xi: (6,) step ``-(H + 1e-9 I)^-1 b`` for ``T_i_j <- T_i_j exp(xi)``; None if singular.
+        n_inliers: pairs in the system.
+        inlier_fraction: ``n_inliers`` / samples of the level.
+        overlap: as in ``Association``.
+        rmse: metres, RMS point-to-point residual of the pairs.
+        corr: the pairs as ``Correspondences`` (only when asked for, else None).
+    """
+
+    H: np.ndarray
+    b: np.ndarray
+    xi: np.ndarray | None
+    n_inliers: int
+    inlier_fraction: float
+    overlap: float
+    rmse: float
+    corr: Correspondences | None = None
 
 
 def compute_normals(points: np.ndarray, valid: np.ndarray, r: int = 2) -> np.ndarray:
@@ -361,7 +473,7 @@ class Tracker:
         Call once per frame before ``track``/``make_keyframe``; returns a new Prediction
         (the arrays are shared, only ``valid`` is new).
         """
-        if self.config.hole_fills == "use" or pred.measured is None:
+        if self.config.hole_fills is HoleFills.USE or pred.measured is None:
             return pred
         return replace(pred, valid=pred.measured_valid)
 
@@ -397,11 +509,11 @@ class Tracker:
         """
         c = self.config
         best = self.align(kf, pred_j, None, T_i_j_init)
-        if c.sparse == "off":
+        if c.sparse is SparseMode.OFF:
             return best
         moved_t, moved_r = pose_distance(T_i_j_init, best.T_i_j)
         large = moved_t > c.sparse_trigger_m or np.degrees(moved_r) > c.sparse_trigger_deg
-        if best.ok and not large and c.sparse != "always":
+        if best.ok and not large and c.sparse is not SparseMode.ALWAYS:
             return best
         uv, _, desc = self.sparse.detect(rgb_j, pred_j)
         T_sparse, _ = self.sparse.pnp(kf, uv, desc, kf.K, c.pnp_reprojection_px,
@@ -429,42 +541,36 @@ class Tracker:
         c = self.config
         levels = levels or c.levels
         T = np.array(T_i_j_init, dtype=np.float64)
-        last = None
-        cache: dict[int, dict | None] = {}
+        cache: dict[int, LevelSamples | None] = {}
         for level in levels:
             if level.stride not in cache:
                 cache[level.stride] = self._samples(pred_j, normals_j, level)
             for _ in range(level.iterations):
                 system = self._linearise(kf, pred_j, normals_j, T, level,
                                          samples=cache[level.stride])
-                if system is None:
+                if system is None or system.xi is None:
                     break
-                H, b = system["H"], system["b"]
-                try:
-                    xi = -np.linalg.solve(H + 1e-9 * np.eye(6), b)
-                except np.linalg.LinAlgError:
-                    break
-                T = orthonormalize(T @ se3_exp(xi))
-                if np.linalg.norm(xi) < c.convergence_eps:
+                T = orthonormalize(T @ se3_exp(system.xi))
+                if np.linalg.norm(system.xi) < c.convergence_eps:
                     break
         last = self._linearise(kf, pred_j, normals_j, T, levels[-1], keep_corr=True,
                                samples=cache.get(levels[-1].stride))
         if last is None:
             return TrackResult(T_i_j=T, info=np.zeros((6, 6)), corr=None, n_inliers=0,
                                inlier_fraction=0.0, condition=np.inf, rmse=np.inf, ok=False)
-        H = last["H"]
+        H = last.H
         # Condition with translation in metres and rotation in radians over a ~1 m lever arm.
         eig = np.linalg.eigvalsh(0.5 * (H + H.T))
         condition = float(eig[-1] / max(eig[0], 1e-300)) if eig[-1] > 0 else np.inf
-        n_in = int(last["n_inliers"])
-        frac = float(last["inlier_fraction"])
+        n_in = last.n_inliers
+        frac = last.inlier_fraction
         ok = n_in >= c.min_inliers and frac >= c.min_inlier_fraction and condition < c.max_condition
-        return TrackResult(T_i_j=T, info=0.5 * (H + H.T), corr=last["corr"], n_inliers=n_in,
-                           inlier_fraction=frac, condition=condition, rmse=float(last["rmse"]),
-                           ok=bool(ok), overlap=float(last["overlap"]))
+        return TrackResult(T_i_j=T, info=0.5 * (H + H.T), corr=last.corr, n_inliers=n_in,
+                           inlier_fraction=frac, condition=condition, rmse=last.rmse,
+                           ok=bool(ok), overlap=last.overlap)
 
     def _samples(self, pred_j: Prediction, normals_j: np.ndarray | None,
-                 level: TrackingLevel) -> dict | None:
+                 level: TrackingLevel) -> LevelSamples | None:
         """Frame-j data of one pyramid level: fixed over its iterations, computed once."""
         c = self.config
         Hh, Ww = pred_j.valid.shape
@@ -480,18 +586,34 @@ class Tracker:
         else:
             n = normals_j[vv, uu].astype(np.float64)
         has_n = np.abs(n).sum(1) > 0
-        return {"v": vv, "u": uu, "p": pred_j.points[vv, uu].astype(np.float64), "n": n,
-                "has_n": has_n, "fields": pred_j.sample(vv, uu)}
+        return LevelSamples(v=vv, u=uu, p=pred_j.points[vv, uu].astype(np.float64), n=n,
+                            has_n=has_n, fields=pred_j.sample(vv, uu))
 
     def _linearise(self, kf: Keyframe, pred_j: Prediction, normals_j: np.ndarray | None,
                    T_i_j: np.ndarray, level: TrackingLevel, keep_corr: bool = False,
-                   samples: dict | None = None):
-        c = self.config
+                   samples: LevelSamples | None = None) -> LinearSystem | None:
+        """One Gauss-Newton step at ``T_i_j``: associate, weigh, solve (None: too few pairs).
+
+        ``samples``: the level's ``_samples`` (computed here when None).
+        """
         if samples is None:
             samples = self._samples(pred_j, normals_j, level)
         if samples is None:
             return None
-        p = samples["p"]
+        pairs = self._associate(kf, samples, T_i_j, level)
+        if pairs is None:
+            return None
+        weighed = self._weigh(kf, samples, pairs, T_i_j[:3, :3])
+        if weighed is None:
+            return None
+        return _solve(pairs, weighed, T_i_j[:3, :3], keep_corr)
+
+    def _associate(self, kf: Keyframe, samples: LevelSamples, T_i_j: np.ndarray,
+                   level: TrackingLevel) -> Association | None:
+        """Projective data association of the samples into ``kf`` at ``T_i_j`` (4, 4), gated by
+        distance (``level.max_dist``) and normal compatibility; None below 6 pairs."""
+        c = self.config
+        p = samples.p
         n_samples = len(p)
         R, t = T_i_j[:3, :3], T_i_j[:3, 3]
         y = p @ R.T + t
@@ -530,59 +652,70 @@ class Tracker:
             q = kf.points_flat[vi * Wk + ui]
             kf_valid = kf.valid_flat[vi * Wk + ui]
         n_i = kf.normals_flat[vi * Wk + ui].astype(np.float64)
-        n_j = samples["n"] @ R.T
+        n_j = samples.n @ R.T
         r = y - q
         dist = np.linalg.norm(r, axis=1)
         cos_max = np.cos(np.radians(c.max_normal_angle_deg))
-        has_n = (np.abs(n_i).sum(1) > 0) & samples["has_n"]
+        has_n = (np.abs(n_i).sum(1) > 0) & samples.has_n
         overlap = float(np.count_nonzero(inside & kf_valid)) / n_samples
         m = inside & kf_valid & (dist < level.max_dist) & has_n
         m &= (n_i * n_j).sum(1) > cos_max
         if m.sum() < 6:
             return None
         idx = np.nonzero(m)[0]
-        pred_p = {k: f[idx] for k, f in samples["fields"].items()}
-        pred_q = kf.pred.sample(vi[idx], ui[idx])
-        res = uweights.compute(c.scheme, R, pred_p, pred_q, residual=r[idx],
+        return Association(idx=idx, p=p[idx], y=y[idx], r=r[idx], n_i=n_i[idx], v_i=vi[idx],
+                           u_i=ui[idx], n_samples=n_samples, overlap=overlap)
+
+    def _weigh(self, kf: Keyframe, samples: LevelSamples, pairs: Association,
+               R_i_j: np.ndarray) -> WeightedPairs | None:
+        """Per-pair information: the scheme's, on the shared scale, plus the association
+        covariance, times the IRLS weight of the robust kernel; None below 6 usable pairs."""
+        c = self.config
+        pred_p = {k: f[pairs.idx] for k, f in samples.fields.items()}
+        pred_q = kf.pred.sample(pairs.v_i, pairs.u_i)
+        res = uweights.compute(c.scheme, R_i_j, pred_p, pred_q, residual=pairs.r,
                                **dict(c.scheme_options))
         W = np.asarray(res.info, dtype=np.float64)
         good = np.asarray(res.valid, dtype=bool) & np.isfinite(W).all(axis=(1, 2))
         if c.info_sigma_ref > 0:
             W = W * uweights.information_scale(W, good, sigma_ref=c.info_sigma_ref)
         if c.tangent_sigma > 0:
-            W = _add_tangent_covariance(W, n_i[idx], c.tangent_sigma, good)
-        idx, W, r_in, p_in = idx[good], W[good], r[idx][good], p[idx][good]
-        if len(idx) < 6:
+            W = _add_tangent_covariance(W, pairs.n_i, c.tangent_sigma, good)
+        W, r_in, p_in, y_in = W[good], pairs.r[good], pairs.p[good], pairs.y[good]
+        if len(r_in) < 6:
             return None
         # IRLS on the whitened (Mahalanobis) residual norm with a robust MAD scale.
-        Wr = (W @ r_in[:, :, None])[:, :, 0]
-        e = np.sqrt(np.maximum(np.sum(r_in * Wr, axis=1), 0.0))
-        if c.robust != "none":
+        e, Wr = information_norm(W, r_in)
+        if c.robust is not RobustKernel.NONE:
             scale = 1.4826 * np.median(e) + 1e-12
-            k = c.robust_k * scale
-            if c.robust == "huber":
-                w_rob = np.where(e <= k, 1.0, k / np.maximum(e, 1e-300))
-            elif c.robust == "cauchy":
-                w_rob = 1.0 / (1.0 + (e / k) ** 2)
-            else:
-                raise UnknownNameError("robust kernel", c.robust, ROBUST_KERNELS)
+            w_rob = robust_weight(c.robust, e, c.robust_k * scale)
             W = W * w_rob[:, None, None]
             Wr = Wr * w_rob[:, None]
-        # J = R [-[p]x, I];  H = sum J^T W J,  b = sum J^T W r
-        J = np.empty((len(idx), 3, 6))
-        J[:, :, :3] = -R @ skew(p_in)
-        J[:, :, 3:] = R
-        WJ = W @ J
-        J2 = J.reshape(-1, 6)
-        H = J2.T @ WJ.reshape(-1, 6)
-        b = J2.T @ Wr.reshape(-1)
-        out = {"H": H, "b": b, "n_inliers": len(idx), "inlier_fraction": len(idx) / n_samples,
-               "overlap": overlap,
-               "rmse": float(np.sqrt(np.mean(np.sum(r_in**2, axis=1))))}
-        if keep_corr:
-            out["corr"] = Correspondences(p_j=p_in, q_i=y[idx] - r_in,
-                                          sqrt_info=uweights.sqrt_information(W))
-        return out
+        return WeightedPairs(p=p_in, y=y_in, r=r_in, info=W, info_r=Wr)
+
+
+def _solve(pairs: Association, weighed: WeightedPairs, R_i_j: np.ndarray,
+           keep_corr: bool) -> LinearSystem:
+    """Normal equations ``H = sum J^T W J``, ``b = sum J^T W r`` with ``J = R [-[p]x, I]``
+    (GTSAM order [omega, v]) and their Gauss-Newton step ``xi = -(H + 1e-9 I)^-1 b``."""
+    p_in, W = weighed.p, weighed.info
+    J = np.empty((len(p_in), 3, 6))
+    J[:, :, :3] = -R_i_j @ skew(p_in)
+    J[:, :, 3:] = R_i_j
+    WJ = W @ J
+    J2 = J.reshape(-1, 6)
+    H = J2.T @ WJ.reshape(-1, 6)
+    b = J2.T @ weighed.info_r.reshape(-1)
+    try:
+        xi = -np.linalg.solve(H + 1e-9 * np.eye(6), b)
+    except np.linalg.LinAlgError:
+        xi = None
+    corr = None
+    if keep_corr:
+        corr = Correspondences(p_j=p_in, q_i=weighed.y - weighed.r, sqrt_info=sqrt_information(W))
+    return LinearSystem(H=H, b=b, xi=xi, n_inliers=len(p_in),
+                        inlier_fraction=len(p_in) / pairs.n_samples, overlap=pairs.overlap,
+                        rmse=float(np.sqrt(np.mean(np.sum(weighed.r**2, axis=1)))), corr=corr)
 
 
 def _add_tangent_covariance(info: np.ndarray, n: np.ndarray, sigma: float,

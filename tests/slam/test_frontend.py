@@ -8,11 +8,20 @@ import numpy as np
 import pytest
 
 from datasets.tum import TumSequence, interpolate_poses
-from slam.frontend import FrontendConfig, Tracker, compute_normals, normals_at
+from slam.errors import ConfigNameError
+from slam.frontend import (
+    FrontendConfig,
+    HoleFills,
+    SparseMode,
+    Tracker,
+    compute_normals,
+    normals_at,
+)
 from slam.geometry import pose_distance, se3_exp, se3_inv, skew, transform
 from uncertainty.errors import UnknownNameError
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import make_predictor
+from uncertainty.robust import RobustKernel
 
 
 def _pair_setup(folder, k):
@@ -194,3 +203,54 @@ def test_information_is_normalised_to_the_shared_scale(synthetic_clean):
         out[sigma0] = tracker.track(kf, pb, b.rgb, np.eye(4))
     np.testing.assert_allclose(out[0.002].T_i_j, out[0.05].T_i_j, atol=1e-12)
     np.testing.assert_allclose(out[0.002].info, out[0.05].info, rtol=1e-9)
+
+
+def test_string_options_become_enums_that_compare_equal_to_the_strings():
+    cfg = FrontendConfig(robust="cauchy", sparse="off", hole_fills="use")
+    assert cfg.robust is RobustKernel.CAUCHY and cfg.robust == "cauchy"
+    assert cfg.sparse is SparseMode.OFF and cfg.hole_fills is HoleFills.USE
+    assert FrontendConfig().robust is RobustKernel.HUBER  # the default is a member too
+    assert dataclasses.replace(cfg, robust="none").robust is RobustKernel.NONE
+    assert cfg == FrontendConfig(robust=RobustKernel.CAUCHY, sparse=SparseMode.OFF,
+                                 hole_fills=HoleFills.USE)
+    with pytest.raises(ConfigNameError, match=r"^FrontendConfig.robust: unknown 'Huber'; "
+                                              r"valid: \('huber', 'cauchy', 'none'\)$"):
+        FrontendConfig(robust="Huber")
+    with pytest.raises(ConfigNameError, match=r"^FrontendConfig.sparse: unknown False"):
+        FrontendConfig(sparse=False)
+
+
+def test_linearise_is_associate_weigh_solve_with_the_gradient_of_the_weighted_cost(
+        synthetic_clean):
+    """``_linearise`` = ``_associate`` -> ``_weigh`` -> ``_solve``: its b is the gradient of
+    0.5 sum r^T W r at fixed pairs and weights (central differences), xi the damped GN step."""
+    a, b, T_gt = _pair_setup(synthetic_clean, 2)
+    sensor = make_predictor("sensor")
+    pa, pb = sensor.predict(a), sensor.predict(b)
+    tracker = Tracker(FrontendConfig(sparse="off"))
+    kf = tracker.make_keyframe(0, 0, a.timestamp, a.rgb, pa, a.K)
+    level = tracker.config.levels[-1]
+    T = T_gt @ se3_exp(np.r_[0.002, -0.001, 0.001, 0.005, 0.0, -0.003])
+    samples = tracker._samples(pb, None, level)
+    pairs = tracker._associate(kf, samples, T, level)
+    weighed = tracker._weigh(kf, samples, pairs, T[:3, :3])
+    system = tracker._linearise(kf, pb, None, T, level, keep_corr=True, samples=samples)
+    assert 6 <= system.n_inliers == len(weighed.p) <= len(pairs.idx)
+    assert system.inlier_fraction == system.n_inliers / len(samples.p)
+    q = weighed.y - weighed.r
+
+    def cost(xi):
+        r = transform(T @ se3_exp(xi), weighed.p) - q
+        return 0.5 * np.einsum("ma,mab,mb->", r, weighed.info, r)
+
+    eps = 1e-6
+    grad = np.array([(cost(eps * d) - cost(-eps * d)) / (2 * eps) for d in np.eye(6)])
+    np.testing.assert_allclose(system.b, grad, rtol=1e-5, atol=1e-6 * np.abs(grad).max())
+    np.testing.assert_allclose(system.xi, -np.linalg.solve(system.H + 1e-9 * np.eye(6),
+                                                           system.b), rtol=1e-12)
+    np.testing.assert_array_equal(system.corr.q_i, q)
+    S = system.corr.sqrt_info
+    np.testing.assert_allclose(np.swapaxes(S, 1, 2) @ S, weighed.info, rtol=1e-9,
+                               atol=1e-9 * np.abs(weighed.info).max())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        system.H = None
