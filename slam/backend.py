@@ -24,6 +24,7 @@ correspondences are held (inside the factors' closures).
 
 from __future__ import annotations
 
+import enum
 import logging
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -33,37 +34,47 @@ import numpy as np
 
 from slam.errors import (
     ConfigError,
-    ConfigNameError,
     SlamError,
     check_bool,
-    check_choice,
+    check_enum,
     check_int,
     check_real,
 )
 from slam.factors import (
-    RobustKernel,
     between_summary_factor,
     dense_pair_factor,
-    resolve_robust,
     subsample_correspondences,
 )
 from slam.geometry import pose_distance
 from slam.types import Constraint
+from uncertainty.robust import RobustKernel
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["BackendConfig", "PoseGraph", "FACTOR_KINDS", "CONSTRAINT_KINDS", "ROBUST_KERNEL_NAMES"]
+__all__ = ["BackendConfig", "FactorKind", "PoseGraph", "FACTOR_KINDS", "CONSTRAINT_KINDS",
+           "ROBUST_KERNEL_NAMES"]
 
-FACTOR_KINDS = ("dense", "between")
+
+class FactorKind(enum.StrEnum):
+    """``BackendConfig.factor``: how an edge with correspondences enters the graph."""
+
+    DENSE = "dense"  # re-linearised per-point CustomFactor (slam.factors.dense_pair_factor)
+    BETWEEN = "between"  # Gaussian summary, BetweenFactorPose3 with the frontend's information
+
+
+FACTOR_KINDS: tuple[str, ...] = tuple(m.value for m in FactorKind)
 CONSTRAINT_KINDS = ("odometry", "loop")
-#: Values of ``BackendConfig.loop_robust`` / ``point_robust`` (a ``RobustKernel`` also works).
+#: Values of ``BackendConfig.loop_robust`` / ``point_robust``; "none" is stored as None.
 ROBUST_KERNEL_NAMES: tuple[str | None, ...] = (*(k.value for k in RobustKernel), None)
-_ROBUST_SHOWN = ", ".join(repr(k.value) for k in RobustKernel) + " or None"
 
 
 @dataclass(frozen=True)
 class BackendConfig:
     """Options of the pose-graph backend.
+
+    String options may be given as plain strings; they are stored as their Enum members
+    (``FactorKind``, ``uncertainty.robust.RobustKernel``; "none" as None), which compare
+    equal to the strings.
 
     Attributes:
         factor: "dense" (re-linearised point factor) or "between" (Gaussian summary).
@@ -84,32 +95,38 @@ class BackendConfig:
         max_points_per_edge: correspondences kept per dense edge (memory and cost bound).
     """
 
-    factor: str = "dense"
-    loop_robust: str | None = "cauchy"
+    factor: FactorKind = FactorKind.DENSE
+    loop_robust: RobustKernel | None = RobustKernel.CAUCHY
     loop_robust_k: float = 3.0
-    point_robust: str | None = "huber"
+    # No second per-point robust kernel: the frontend's IRLS weights are already folded into
+    # each correspondence's sqrt_info, and re-robustifying them lets an odometry edge give
+    # way under loop-closure tension (end-point drift 0.34 m instead of 0.03 m in
+    # tests/slam/test_pipeline.py's there-and-back sequence).
+    point_robust: RobustKernel | None = None
     point_robust_k: float = 3.0
-    info_scale: float = 1.0
+    # Dense per-point terms are correlated (TRUST3R.md, known limits): their summed
+    # information is deflated so loop edges are weighed against odometry sensibly. 0.034 was
+    # fitted on the training data so that the pose covariances are calibrated
+    # (benchmarks/calibrate_covariance.py, results in
+    # benchmarks/tuning/covariance_calibration.md; the hand-set value was 0.01).
+    info_scale: float = 0.034
     isam_relinearize_threshold: float = 0.01
     relinearize_skip: int = 1
     isam_extra_iterations: int = 2
     final_batch: bool = True
-    lm_max_iterations: int = 100
-    lm_relative_error_tol: float = 1e-10
+    # The final batch LM's stopping rule, set for speed (the pipeline's values since 8f519d0,
+    # "faster loop verification and batch LM defaults"; before: 100 and 1e-10).
+    lm_max_iterations: int = 30
+    lm_relative_error_tol: float = 1e-6
     prior_sigmas: tuple[float, float] = (1e-6, 1e-6)
     max_points_per_edge: int = 2000
 
     def __post_init__(self) -> None:
-        check_choice(self, "factor", FACTOR_KINDS)
-        for name in ("loop_robust", "point_robust"):  # names as resolve_robust reads them
-            value = getattr(self, name)
-            try:
-                ok = value is None or (isinstance(value, str) and resolve_robust(value))
-            except SlamError:
-                ok = False
-            if not ok:
-                raise ConfigNameError(f"BackendConfig.{name}", value, ROBUST_KERNEL_NAMES,
-                                      shown=_ROBUST_SHOWN)
+        check_enum(self, "factor", FactorKind)
+        for name in ("loop_robust", "point_robust"):
+            check_enum(self, name, RobustKernel, optional=True)
+            if getattr(self, name) is RobustKernel.NONE:  # one spelling of "no kernel"
+                object.__setattr__(self, name, None)
         for name in ("loop_robust_k", "point_robust_k", "info_scale", "isam_relinearize_threshold"):
             check_real(self, name, gt=0)
         for name in ("relinearize_skip", "lm_max_iterations", "max_points_per_edge"):
@@ -235,7 +252,7 @@ class PoseGraph:
         is_loop = c.kind == "loop"
         edge_robust = cfg.loop_robust if is_loop else None
         T_i_j = np.asarray(c.T_i_j, dtype=np.float64)
-        if cfg.factor == "dense" and c.corr is not None and len(c.corr) > 0:
+        if cfg.factor is FactorKind.DENSE and c.corr is not None and len(c.corr) > 0:
             corr, boost = subsample_correspondences(
                 c.corr, cfg.max_points_per_edge, seed=(abs(i), abs(j), len(c.corr))
             )
@@ -250,7 +267,7 @@ class PoseGraph:
                 "dense %s edge (%d, %d): %d of %d points", c.kind, i, j, len(corr), len(c.corr)
             )
         else:
-            if cfg.factor == "dense":
+            if cfg.factor is FactorKind.DENSE:
                 logger.debug("edge (%d, %d) has no correspondences: between summary", i, j)
             try:
                 scale = cfg.info_scale if c.deflate else 1.0

@@ -8,13 +8,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from slam.backend import BackendConfig, PoseGraph
-from slam.errors import SlamError
+from slam.backend import BackendConfig, FactorKind, PoseGraph
+from slam.errors import ConfigNameError, SlamError
 from slam.factors import DensePairResidual, gauss_newton_information
 from slam.geometry import pose_distance, se3_exp, se3_inv, so3_exp, transform
 from slam.types import Constraint, Correspondences
+from uncertainty.robust import RobustKernel
 
-PLAIN = BackendConfig(loop_robust=None, point_robust=None)
+# Undeflated edges (info_scale 1, the backend's default before it became the calibrated
+# 0.034): the covariance checks compare with gauss_newton_information of all points, and the
+# deflation tests replace info_scale relative to 1.
+PLAIN = BackendConfig(loop_robust=None, point_robust=None, info_scale=1.0)
 
 
 def circle_poses(n: int, radius: float = 1.5, arc_deg: float = 330.0) -> list[np.ndarray]:
@@ -295,3 +299,20 @@ def test_errors_are_slam_errors():
         BackendConfig(factor="sparse")
     with pytest.raises(SlamError, match="valid: 'huber', 'cauchy'"):
         BackendConfig(loop_robust="tukey")
+
+
+def test_string_options_become_enums_and_none_has_one_spelling():
+    cfg = BackendConfig(factor="between", loop_robust="huber", point_robust="none")
+    assert cfg.factor is FactorKind.BETWEEN and cfg.factor == "between"
+    assert cfg.loop_robust is RobustKernel.HUBER and cfg.point_robust is None
+    assert dataclasses.replace(cfg, factor="dense").factor is FactorKind.DENSE
+    with pytest.raises(ConfigNameError, match=r"^BackendConfig.point_robust: unknown 'l2'; "
+                                              r"valid: 'huber', 'cauchy', 'none' or None$"):
+        BackendConfig(point_robust="l2")
+
+
+def test_defaults_are_the_calibrated_values_the_pipeline_runs_with():
+    cfg = BackendConfig()
+    assert cfg.info_scale == 0.034 and cfg.point_robust is None
+    assert cfg.lm_relative_error_tol == 1e-6 and cfg.lm_max_iterations == 30
+    assert cfg.loop_robust is RobustKernel.CAUCHY and cfg.factor is FactorKind.DENSE
