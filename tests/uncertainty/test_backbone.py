@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from slam.geometry import unproject
 from uncertainty.backbone import (
     BackboneConfig,
     RGBDBackbone,
@@ -42,11 +41,19 @@ def test_fill_depth_holes_recovers_constant_plane():
     assert torch.allclose(fill_depth_holes(depth), torch.full_like(depth, 1.7))
 
 
-def test_unproject_depth_matches_slam_geometry():
+def test_unproject_depth_inverts_the_pinhole_projection():
+    # Independent reference: K^-1 [u, v, 1]^T z per pixel (pixel centres at integers), and
+    # projecting the points back with K lands on the pixel grid.
     rng = np.random.default_rng(1)
     depth = rng.uniform(0.5, 4.0, (240, 320)).astype(np.float32)
     ours = unproject_depth(torch.from_numpy(depth)[None], torch.from_numpy(K)[None].float())
-    np.testing.assert_allclose(ours[0].numpy(), unproject(depth, K), rtol=1e-6, atol=1e-6)
+    ours = ours[0].numpy().astype(np.float64)
+    v, u = np.mgrid[:240, :320]
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1).astype(np.float64)
+    ref = (pix @ np.linalg.inv(K).T) * depth[..., None].astype(np.float64)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
+    back = ours @ K.T
+    np.testing.assert_allclose(back[..., :2] / back[..., 2:], pix[..., :2], atol=1e-3)
 
 
 def _inputs(B=2, H=48, W=64, seed=0):
