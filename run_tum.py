@@ -247,31 +247,29 @@ class Interrupted(KeyboardInterrupt):
 
 
 class Progress:
-    """What the run has reached, for the interrupt message: the output folder, the scheme
-    being run, its frame count and total, and the schemes finished before it."""
+    """What the run has reached, for the interrupt message: the output folder, the schemes
+    being run (in lockstep), the frame count and the total."""
 
     def __init__(self, bars: bool):
         self.bars = bars
         self.out: Path | None = None
-        self.scheme: str | None = None
+        self.schemes: list[str] = []
         self.count = 0
         self.total = 0
-        self.finished: list[str] = []
 
-    def factory(self, scheme: str, total: int):
+    def factory(self, label: str, total: int):
         """``run_comparison``'s progress factory: counts frames, draws a bar if asked."""
-        if self.scheme is not None:
-            self.finished.append(self.scheme)  # run_comparison only moves on after success
-        self.scheme, self.count, self.total = scheme, 0, int(total)
+        self.schemes, self.count, self.total = label.split(","), 0, int(total)
         bar = None
         if self.bars:
             from tqdm import tqdm
 
-            bar = tqdm(total=total, desc=f"{scheme:>10}", unit="frame", leave=True)
+            desc = label if len(self.schemes) == 1 else f"{len(self.schemes)} schemes"
+            bar = tqdm(total=total, desc=desc, unit="frame", leave=True)
         progress = self
 
         class _Callback:
-            def __call__(self, count, result):
+            def __call__(self, count, step):
                 progress.count = int(count)
                 if bar is not None:
                     bar.update(1)
@@ -283,18 +281,15 @@ class Progress:
         return _Callback()
 
     def interrupted_message(self) -> str:
-        if self.scheme is None:
+        if not self.schemes:
             where = f" (output folder {self.out})" if self.out is not None else ""
             return f"interrupted before tracking started{where}"
-        msg = (f"interrupted after {self.count} frames of scheme {self.scheme} "
+        msg = (f"interrupted after {self.count} frames of schemes {','.join(self.schemes)} "
                f"(of {self.total})")
         if self.out is not None:
-            traj = self.out / self.scheme / "trajectory.txt"
-            msg += (f"; partial trajectory in {traj}" if traj.is_file()
-                    else "; no trajectory written yet")
-            if self.finished:
-                msg += (f"; finished schemes {','.join(self.finished)} in "
-                        f"{self.out / 'results.json'}")
+            written = [s for s in self.schemes if (self.out / s / "trajectory.txt").is_file()]
+            msg += (f"; partial trajectories in {self.out}/<scheme>/trajectory.txt for "
+                    f"{','.join(written)}" if written else "; no trajectory written yet")
         return msg
 
 
@@ -347,7 +342,7 @@ def main(argv=None) -> int:
 def _run(args, progress: Progress) -> int:
     from datasets.sequence import open_sequence
     from slam.config import PipelineConfig, load_config
-    from slam.experiment import compatible_schemes, run_comparison
+    from slam.experiment import run_comparison
     from uncertainty.predictors import make_predictor
 
     resolution, schemes = check_options(args)  # before any file is touched
@@ -380,10 +375,9 @@ def _run(args, progress: Progress) -> int:
         config = PipelineConfig()
         if args.config:
             config = load_config(args.config, base=config)
-        if schemes is None:
-            schemes = compatible_schemes(predictor.predict(sequence[0]))
         log.info("%s: %d frames at %s, predictor %s, schemes %s -> %s", sequence.name,
-                 len(sequence), args.resolution, args.predictor, ",".join(schemes), out)
+                 len(sequence), args.resolution, args.predictor,
+                 ",".join(schemes) if schemes else "all it supports", out)
 
         map_config = None
         if args.map:

@@ -195,8 +195,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--confidence", type=float, default=0.95, help="interval coverage")
     p.add_argument("--bootstrap", default="auto", choices=("auto", "plain", "cluster"),
                    help="resampling: cluster (sequences, then seeds; auto's choice) or plain")
-    p.add_argument("--cache-frames", type=int, default=400,
-                   help="predictions kept in memory and shared by the schemes of a run")
     p.add_argument("--cache", default=str(REPO / "cache"), help="synthetic sequences' folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="info logging")
@@ -273,7 +271,7 @@ def run(args, *, command: str) -> int:
                 factory = _postfix_factory(bar, task) if bar is not None else None
                 run_comparison(sequences[task.sequence][2], predictor, schemes, task.out,
                                config=config, progress_factory=factory,
-                               sequence_name=task.sequence, cache_frames=args.cache_frames,
+                               sequence_name=task.sequence,
                                metadata={"task": meta})
             else:
                 log.info("%s/%s: done before, skipped", task.sequence, task.seed_label)

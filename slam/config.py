@@ -92,17 +92,9 @@ class LoopConfig:
 @dataclass(frozen=True)
 class PipelineConfig:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
-    # Dense per-point terms are correlated (TRUST3R.md, known limits): deflate their summed
-    # information so loop edges are weighed against odometry sensibly.
-    # No second per-point robust kernel in the backend: the frontend's IRLS weights are
-    # already folded into each correspondence's sqrt_info, and re-robustifying them lets an
-    # odometry edge give way under loop-closure tension (end-point drift 0.34 m instead of
-    # 0.03 m in tests/slam/test_pipeline.py's there-and-back sequence).
-    # info_scale 0.034 and frame_info_scale 0.15 were fitted on the training data so that the
-    # pose covariances are calibrated (benchmarks/calibrate_covariance.py, results in
-    # benchmarks/tuning/covariance_calibration.md; the hand-set value was 0.01).
-    backend: BackendConfig = field(default_factory=lambda: BackendConfig(
-        info_scale=0.034, point_robust=None, lm_relative_error_tol=1e-6, lm_max_iterations=30))
+    # The backend's defaults (information deflation fitted on training data, no second
+    # per-point robust kernel): see slam.backend.BackendConfig.
+    backend: BackendConfig = field(default_factory=BackendConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
     lost_sigma_rot: float = 0.05  # rad; weak motion-model edge bridging a tracking loss
     lost_sigma_trans: float = 0.05  # metres
@@ -112,6 +104,10 @@ class PipelineConfig:
     # i.e. up to ~1 deg at fr1_rpy's 50 deg/s); "rgb" stamps with the rgb time.
     stamp: StampClock = StampClock.DEPTH
     prefetch: int = 2  # frames read and predicted ahead in a background thread (0: in the loop)
+    # A keyframe no longer tracked against keeps every keyframe_stride-th row and column
+    # (slam.pipeline.KeyframeStore; loop verification samples its source at stride 4 and
+    # more, and the map's 2 cm voxels are ~2 pixels wide at 2 m). 1 keeps full resolution.
+    keyframe_stride: int = 2
     # Every frame's 6x6 pose covariance (slam.covariance): written incrementally from iSAM2's
     # marginals, finally from the batch solution's; plus the relative-pose covariances of
     # consecutive frames and of 1 s intervals (joint marginals) for the NEES evaluation.
@@ -132,6 +128,7 @@ class PipelineConfig:
         check_choice(self, "stamp", STAMP_CLOCKS)
         object.__setattr__(self, "stamp", StampClock(self.stamp))
         check_int(self, "prefetch", ge=0)
+        check_int(self, "keyframe_stride", ge=1)
         check_bool(self, "covariances")
         if self.frame_info_scale is not None:
             check_real(self, "frame_info_scale", gt=0)

@@ -13,11 +13,14 @@ Output layout under ``out_dir``::
     config.yaml               the resolved pipeline configuration (also in results.json)
     trajectories.png, ate_over_time.png, schemes.png
 
-The predictor runs once per frame: ``run_comparison`` wraps it in a ``CachedPredictor``, so
-every scheme's run tracks the very same Prediction objects (the first run predicts, the
-others read the cache). Speed is therefore reported twice per scheme: ``fps`` is wall clock
-(the first scheme's includes the prediction, the others' do not) and ``tracking_fps``
-excludes the time spent in the real predictor, so it compares across schemes.
+The schemes run in lockstep (``slam.pipeline.run_lockstep``): one pass over the frames, the
+predictor runs once per frame and every scheme's session steps on that same Prediction, so
+no prediction is kept beyond its frame (only the sessions' keyframes stay). results.json is
+written with its header before tracking starts and after each scheme's evaluation; the
+trajectories grow frame by frame during the pass. Speed is reported twice per scheme:
+``fps`` counts the scheme's own time plus the shared prediction (what a run of that scheme
+alone would take) and ``tracking_fps`` excludes the prediction, so it compares across
+schemes.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import numpy as np
 from slam.config import PipelineConfig, with_scheme
 from slam.errors import SlamError
 from slam.geometry import transform
-from slam.pipeline import RunResult, run_slam
+from slam.pipeline import RunResult, run_lockstep
 from uncertainty import weights as uweights
 
 log = logging.getLogger(__name__)
@@ -145,7 +148,7 @@ def check_schemes(schemes: Sequence[str], prediction) -> None:
 def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | Path, *,
                    config: PipelineConfig | None = None,
                    progress_factory: Callable[[str, int], Callable] | None = None,
-                   sequence_name: str = "", cache_frames: int = DEFAULT_CACHE_FRAMES,
+                   sequence_name: str = "",
                    metadata: Mapping | None = None,
                    map_config=None, recorder=None) -> dict[str, dict]:
     """Run every scheme in ``schemes`` on ``sequence`` and write the comparison to ``out_dir``.
@@ -153,14 +156,14 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     Args:
         sequence: a ``datasets.tum.TumSequence`` (re-iterable; ground truth optional).
         predictor: ``predict(frame) -> Prediction``.
-        schemes: weighting scheme names (``uncertainty.weights.SCHEMES``).
+        schemes: weighting scheme names (``uncertainty.weights.SCHEMES``); None: every
+            scheme the predictor's output supports.
         out_dir: output folder (created).
         config: pipeline configuration; the scheme is substituted per run.
-        progress_factory: ``(scheme, n_frames) -> callback(count, result)`` for progress bars,
-            returning an object with ``close()`` optional.
+        progress_factory: ``(label, n_frames) -> callback(count, step)`` for a progress bar,
+            called once (label: the schemes, comma-separated; the schemes run in lockstep);
+            ``step`` maps scheme -> ``FrameResult``; the callback may have ``close()``.
         sequence_name: name written in results.json / results.md (default: the path).
-        cache_frames: predictions of at most this many frames are kept in memory and shared
-            by the schemes' runs (see ``CachedPredictor``); 0 predicts in every run.
         metadata: extra JSON-safe entries for results.json's header (e.g. the task that
             made it, so a resumable driver can recognise its own results).
         map_config: a ``slam.mapping.MapConfig`` to fuse each scheme's keyframes into
@@ -181,8 +184,11 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     dump_config(config, out_dir / "config.yaml")  # run_tum.py --config reproduces the run
-    predictor = CachedPredictor(predictor, cache_frames)
+    # Frame 0 is predicted once: for the scheme check here, then reused by the run.
+    predictor = CachedPredictor(predictor, max_frames=1)
     first = predictor.predict(sequence[0])
+    if schemes is None:
+        schemes = compatible_schemes(first)
     check_schemes(schemes, first)
     gt = sequence.groundtruth if getattr(sequence, "has_groundtruth", False) else None
     results: dict[str, dict] = {}
@@ -194,27 +200,31 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
               if hasattr(sequence.camera, "width_height")
               else [int(first.points.shape[1]), int(first.points.shape[0])],
               "default_scheme": uweights.default_scheme(first),
+              "schemes_in_lockstep": list(schemes),
               "config": config_to_dict(config),
               **dict(metadata or {})}
-    for scheme in schemes:
-        cb = progress_factory(scheme, len(sequence)) if progress_factory else None
-        predict_before = predictor.predict_seconds
-        on_frame = None
-        if recorder is not None:
-            options = _scheme_options(config, scheme)
+    write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
+    on_frame = None
+    if recorder is not None:
+        options = {scheme: _scheme_options(config, scheme) for scheme in schemes}
 
-            def on_frame(frame, pred, result, scheme=scheme, options=options):
-                recorder.frame(scheme, frame, pred, result, scheme_options=options)
-        try:
-            res = run_slam(sequence, predictor, with_scheme(config, scheme),
-                           trajectory_path=out_dir / scheme / "trajectory.txt",
-                           covariance_path=out_dir / scheme / "covariances.txt", progress=cb,
-                           on_frame=on_frame)
-            if recorder is not None:
-                recorder.finish(scheme, res)
-        finally:
-            if cb is not None and hasattr(cb, "close"):
-                cb.close()
+        def on_frame(scheme, frame, pred, result):
+            recorder.frame(scheme, frame, pred, result, scheme_options=options[scheme])
+    cb = progress_factory(",".join(schemes), len(sequence)) if progress_factory else None
+    try:
+        finished = run_lockstep(sequence, predictor,
+                                {scheme: with_scheme(config, scheme) for scheme in schemes},
+                                out_dir=out_dir, on_frame=on_frame,
+                                progress=(lambda n, step: cb(n, step)) if cb else None)
+    finally:
+        if cb is not None and hasattr(cb, "close"):
+            cb.close()
+    # The prediction is shared: each scheme's own cost is its tracking and backend.
+    predict_seconds = predictor.predict_seconds
+    for scheme in schemes:
+        res = finished.pop(scheme)
+        if recorder is not None:
+            recorder.finish(scheme, res)
         spans = lost_spans(res.events, len(res.timestamps))
         metrics = {"fps": res.fps, "keyframes": res.keyframes,
                    "loop_closures": res.loop_closures, "frames": len(res.timestamps),
@@ -222,8 +232,6 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                    "lost_spans": spans,
                    "recoveries": [e.frame_index for e in res.events if e.kind == "recovered"],
                    "seconds": res.seconds}
-        # The prediction is shared (cached); the per-scheme cost is tracking and backend.
-        predict_seconds = predictor.predict_seconds - predict_before
         tracking_seconds = float(np.sum(res.frame_seconds)) - predict_seconds
         metrics["predict_seconds"] = predict_seconds
         metrics["tracking_fps"] = (len(res.timestamps) / tracking_seconds
@@ -240,7 +248,7 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                                               or fusion_run is None):
                 fusion_run = (scheme, res, metrics.pop("_map_alignment"), build)
             metrics.pop("_map_alignment", None)
-        # Keyframes hold ~5 MB each: only the run kept for the fusion comparison keeps them.
+        # Only the run kept for the fusion comparison keeps its keyframes.
         res = dataclasses.replace(res, keyframe_data=None)
         nees_series = metrics.pop("_nees", None)
         private = {"_tm": tm} if tm is not None else {}
@@ -255,8 +263,8 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
                                            reference, first)
         write_json_atomic(out_dir / "results.json", {**header, "schemes": results})
     fusion_run = None  # releases the kept run's keyframes before the plots
-    log.info("predictor ran on %d frames (%.1f s); %d predictions reused", predictor.calls,
-             predictor.predict_seconds, predictor.hits)
+    log.info("predictor ran on %d frames (%.1f s), shared by %d schemes", predictor.calls,
+             predictor.predict_seconds, len(schemes))
     tracking_fps = evaluation.Column("tracking_fps", "tracking speed (frames/s)", ".1f", "higher")
     columns = [tracking_fps if c == "tracking_fps" else c for c in TABLE_COLUMNS
                if any(c in r for r in results.values())]

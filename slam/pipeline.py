@@ -9,10 +9,12 @@ the optimised poses at the end.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import logging
 import time
 import tracemalloc
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -71,9 +73,9 @@ class RunResult:
             relative poses over that interval (``slam.covariance.RelativeCovariance``), if
             requested, else None.
         keyframe_data: kf_id -> ``slam.frontend.Keyframe`` (its prepared prediction: what a
-            map is fused from, ``slam.map_fusion``). About 5 MB each at 320x240: a caller
-            that keeps many results should drop it (``dataclasses.replace(r,
-            keyframe_data=None)``).
+            map is fused from, ``slam.map_fusion``); all but the last are compacted
+            (``PipelineConfig.keyframe_stride``, ``KeyframeStore``). A caller that keeps
+            many results should drop it (``dataclasses.replace(r, keyframe_data=None)``).
         edges: (i, j, kind) of every pose-graph constraint ("odometry" or "loop").
     """
 
@@ -169,6 +171,76 @@ class _Writer:
             self._w = None
 
 
+class KeyframeStore:
+    """Keyframe data, made once per frame and shared by every session that makes that frame
+    a keyframe, and compacted once it is no longer tracked against.
+
+    A keyframe's data (its prepared prediction, normals, ORB keypoints) depends on the frame
+    and on the frontend options other than the weighting scheme, so sessions that step on
+    the same predictions (``run_lockstep``) share it: each session gets a shallow copy with
+    its own ``kf_id``. While a keyframe is the one being tracked against it is kept at full
+    resolution; afterwards only loop verification (and map fusion) read it, and it is
+    replaced by ``compact_keyframe(kf, stride)``: every ``stride``-th row and column of
+    its per-pixel arrays, with intrinsics to match (about 1 / stride^2 of the memory; a
+    320x240 NIW keyframe is ~7.6 MB at full resolution). In lockstep the keyframes of all
+    sessions therefore take at most one compacted copy per distinct keyframe frame.
+    """
+
+    def __init__(self):
+        self._full: tuple[tuple, Keyframe] | None = None  # the newest frame's keyframe
+        self._compact: dict[tuple, Keyframe] = {}
+
+    @staticmethod
+    def _key(tracker: Tracker, frame_index: int, timestamp: float) -> tuple:
+        # The scheme does not change a keyframe's data; every other frontend option may.
+        options = replace(tracker.config, scheme="uniform", scheme_options=())
+        return (int(frame_index), float(timestamp), repr(options))
+
+    def make(self, tracker: Tracker, kf_id: int, frame: Frame, pred) -> Keyframe:
+        """Keyframe ``kf_id`` of ``frame`` (``pred``: the prepared prediction); sessions in
+        lockstep make a frame's keyframes one after another, so the newest one is reused."""
+        key = self._key(tracker, frame.index, frame.timestamp)
+        if self._full is None or self._full[0] != key:
+            self._full = (key, tracker.make_keyframe(-1, frame.index, frame.timestamp,
+                                                     frame.rgb, pred, frame.K))
+        return _with_id(self._full[1], kf_id)
+
+    def compact(self, tracker: Tracker, kf: Keyframe, stride: int) -> Keyframe:
+        """``kf`` at every ``stride``-th pixel (shared between sessions); 1: ``kf`` itself."""
+        if stride == 1:
+            return kf
+        key = (*self._key(tracker, kf.frame_index, kf.timestamp), int(stride))
+        if key not in self._compact:
+            self._compact[key] = compact_keyframe(kf, stride)
+        return _with_id(self._compact[key], kf.kf_id)
+
+
+def _with_id(kf: Keyframe, kf_id: int) -> Keyframe:
+    out = copy.copy(kf)  # shares the arrays
+    out.kf_id = int(kf_id)
+    return out
+
+
+def compact_keyframe(kf: Keyframe, stride: int) -> Keyframe:
+    """``kf`` with every ``stride``-th row and column (from 0) of its prediction and
+    normals and intrinsics to match (pixel u' is pixel ``stride * u'``: f and c divided by
+    ``stride``); the ORB keypoints (3D points, descriptors) are kept whole."""
+    s = int(stride)
+    pred = kf.pred
+    H, W = pred.valid.shape
+    per_pixel = {f.name: np.ascontiguousarray(getattr(pred, f.name)[::s, ::s])
+                 for f in dataclasses.fields(pred)
+                 if isinstance(getattr(pred, f.name), np.ndarray)
+                 and getattr(pred, f.name).shape[:2] == (H, W)}
+    K = np.array(kf.K, dtype=np.float64)
+    K[:2, :] /= s
+    K[2, :] = (0.0, 0.0, 1.0)
+    return Keyframe(kf_id=kf.kf_id, frame_index=kf.frame_index, timestamp=kf.timestamp,
+                    pred=replace(pred, **per_pixel),
+                    normals=np.ascontiguousarray(kf.normals[::s, ::s]), K=K, kp_uv=kf.kp_uv,
+                    kp_xyz=kf.kp_xyz, kp_desc=kf.kp_desc)
+
+
 @dataclass(frozen=True)
 class FrameResult:
     """What ``Session.step`` returns for one frame.
@@ -202,14 +274,19 @@ class Session:
     frame in time order, then ``finish()`` for the optimised ``RunResult``; ``abort()``
     closes the trajectory file after an error. ``run_slam`` is this loop over a sequence
     and a predictor; a notebook, a ROS node or a sweep can drive a session directly, and
-    several sessions (one per weighting scheme) can consume the same predictions.
+    several sessions (one per weighting scheme) can consume the same predictions
+    (``run_lockstep``), sharing their keyframe data through one ``KeyframeStore``
+    (``keyframes``; default: a store of the session's own).
     """
 
     def __init__(self, config: PipelineConfig | None = None, *,
                  trajectory_path: str | Path | None = None,
-                 covariance_path: str | Path | None = None):
+                 covariance_path: str | Path | None = None,
+                 keyframes: KeyframeStore | None = None):
         config = config or PipelineConfig()  # validated where it was built
         self.config = config
+        # Sessions stepping on the same predictions may share one store (run_lockstep).
+        self._store = keyframes if keyframes is not None else KeyframeStore()
         self.tracker = Tracker(config.frontend)
         self.graph = PoseGraph(config.backend)
         self._writer = _Writer(trajectory_path)
@@ -319,8 +396,7 @@ class Session:
 
     def _add_keyframe(self, frame: Frame, pred, T_w_c: np.ndarray) -> Keyframe:
         kf_id = len(self._keyframes)
-        new = self.tracker.make_keyframe(kf_id, frame.index, frame.timestamp, frame.rgb, pred,
-                                         frame.K)
+        new = self._store.make(self.tracker, kf_id, frame, pred)
         self._keyframes[kf_id] = new
         self.graph.add_keyframe(kf_id, T_w_c)
         return new
@@ -332,6 +408,9 @@ class Session:
         (T_w_c, T_kf_c) in the new keyframe."""
         new = self._add_keyframe(frame, pred, T_w_c)
         self.graph.add_constraint(replace(edge, j=new.kf_id))
+        old = self._kf  # no longer tracked against: loop verification and the map read it
+        self._keyframes[old.kf_id] = self._store.compact(self.tracker, old,
+                                                         self.config.keyframe_stride)
         _close_loops(self.tracker, self.graph, self._keyframes, new, self.config.loops, frame,
                      self._event)
         self.graph.update()
@@ -546,6 +625,83 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
         source.close()
 
 
+def run_lockstep(frames: Iterable[Frame], predictor, configs: Mapping[str, PipelineConfig], *,
+                 out_dir: str | Path | None = None,
+                 progress: Callable[[int, dict[str, FrameResult]], None] | None = None,
+                 on_frame: Callable[[str, Frame, object, FrameResult], None] | None = None
+                 ) -> dict[str, RunResult]:
+    """Several sessions (e.g. one per weighting scheme) on one pass over ``frames``: the
+    predictor runs once per frame and every session steps on that same prediction.
+
+    Each session's result equals ``run_slam(frames, predictor, configs[name])`` for a
+    deterministic predictor (the sessions share nothing but the read-only prediction).
+    Memory: the prediction of a frame is dropped once every session has stepped on it; what
+    stays is each session's keyframes (``PipelineConfig.keyframe_stride``).
+
+    Args:
+        configs: name -> configuration of that session (names are folder names).
+        out_dir: ``DIR/<name>/trajectory.txt`` and ``covariances.txt`` are written
+            incrementally (None: no files).
+        progress: called after each frame with (frame count, name -> ``FrameResult``).
+        on_frame: called after each session's step with (name, frame, prepared prediction,
+            ``FrameResult``), e.g. ``slam.rerun_log.RerunRecorder.frame``.
+    Returns:
+        name -> ``RunResult``, in the order of ``configs``. ``seconds`` and ``frame_seconds``
+        are the session's own time plus the shared prediction time: what a run of that
+        session alone would take without the read-ahead (``fps`` compares across sessions).
+    """
+    if not configs:
+        raise SlamError("run_lockstep: no configurations to run")
+    sessions: dict[str, Session] = {}
+    store = KeyframeStore()  # keyframe data made and compacted once for every session
+    for name, config in configs.items():
+        folder = Path(out_dir) / name if out_dir is not None else None
+        sessions[name] = Session(config,
+                                 trajectory_path=folder / "trajectory.txt" if folder else None,
+                                 covariance_path=folder / "covariances.txt" if folder else None,
+                                 keyframes=store)
+    own = dict.fromkeys(sessions, 0.0)  # each session's own seconds (steps and finish)
+
+    def predicted(frames):
+        for frame in frames:
+            t = time.perf_counter()
+            pred = predictor.predict(frame)
+            yield frame, pred, time.perf_counter() - t
+
+    depth = max(config.prefetch for config in configs.values())
+    source = prefetch(predicted(frames), depth) if depth > 0 else predicted(frames)
+    predict_total = 0.0
+    n_frames = 0
+    try:
+        for frame, pred, predict_seconds in source:
+            predict_total += predict_seconds
+            n_frames += 1
+            step: dict[str, FrameResult] = {}
+            for name, session in sessions.items():
+                t = time.perf_counter()
+                prepared = session.prepare(pred)
+                step[name] = session.step(frame, prepared, predict_seconds=predict_seconds)
+                own[name] += time.perf_counter() - t
+                if on_frame is not None:
+                    on_frame(name, frame, prepared, step[name])
+            del pred  # the next frame's prediction replaces it; keyframes keep their own
+            if progress:
+                progress(n_frames, step)
+        results = {}
+        for name, session in sessions.items():
+            t = time.perf_counter()
+            res = session.finish()
+            own[name] += time.perf_counter() - t
+            results[name] = replace(res, seconds=own[name] + predict_total)
+        return results
+    except BaseException:
+        for session in sessions.values():
+            session.abort()
+        raise
+    finally:
+        source.close()
+
+
 def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyframe],
                  new: Keyframe, cfg: LoopConfig, frame: Frame, event) -> int:
     """Verify loop candidates of keyframe ``new`` and add the accepted loop constraints.
@@ -573,7 +729,8 @@ def _close_loops(tracker: Tracker, graph: PoseGraph, keyframes: dict[int, Keyfra
     fc = tracker.config
     _, k = max(scored)
     old = keyframes[k]
-    T_init, _ = tracker.sparse.pnp(old, new.kp_uv, new.kp_desc, old.K,
+    # new.K: the intrinsics of new's keypoints (old.K is its possibly compacted grid's).
+    T_init, _ = tracker.sparse.pnp(old, new.kp_uv, new.kp_desc, new.K,
                                    fc.pnp_reprojection_px, fc.pnp_min_inliers)
     if T_init is None:
         return 0

@@ -578,7 +578,6 @@ class SweepTask:
         max_frames, stride, resolution: the frame selection (``open_spec``).
         config: the resolved ``PipelineConfig``.
         metadata: what identifies the task (JSON types), results.json's ``task`` header.
-        cache_frames: predictions kept in memory and shared by the schemes.
     """
 
     sequence: str
@@ -593,7 +592,6 @@ class SweepTask:
     resolution: tuple[int, int]
     config: object
     metadata: dict
-    cache_frames: int = 400
 
     @property
     def seed_label(self) -> str:
@@ -668,7 +666,7 @@ def run_task(task: SweepTask, *, counter=None, threads: int | None = None) -> Ta
             _limit_threads(threads)
         run_comparison(sequence, predictor, task.schemes, task.out, config=task.config,
                        progress_factory=_counter_factory(counter) if counter else None,
-                       sequence_name=task.sequence, cache_frames=task.cache_frames,
+                       sequence_name=task.sequence,
                        metadata={"task": task.metadata})
     except Exception as exc:
         log.warning("%s failed: %s", task.key, one_line(exc))
@@ -679,12 +677,15 @@ def run_task(task: SweepTask, *, counter=None, threads: int | None = None) -> Ta
 
 
 def _counter_factory(counter, every: int = 10):
-    def factory(scheme, total):
+    """``run_comparison``'s progress factory feeding ``counter`` with the frames tracked,
+    summed over the schemes (they run in lockstep: each frame counts once per scheme)."""
+    def factory(label, total):
         sent = [0]
+        k = len(label.split(","))
 
-        def progress(n, result):
+        def progress(n, step):
             if n - sent[0] >= every or n == total:
-                counter.add.remote(n - sent[0])
+                counter.add.remote(k * (n - sent[0]))
                 sent[0] = n
 
         return progress
@@ -726,8 +727,8 @@ class PredictorPlan:
     schemes: tuple[str, ...]
 
 
-def plan_sweep(sweep: SweepSpec, out: Path, *, cache: Path, progress: bool = False,
-               cache_frames: int = 400) -> tuple[list[SweepTask], dict[str, PredictorPlan]]:
+def plan_sweep(sweep: SweepSpec, out: Path, *, cache: Path, progress: bool = False
+               ) -> tuple[list[SweepTask], dict[str, PredictorPlan]]:
     """Every task of ``sweep``, checked before any run: each sequence is opened (a bad entry
     fails here, before hours of work; synthetic ones are generated into ``cache``), each
     predictor is built once and predicts one frame, to learn whether it takes a seed and
@@ -793,7 +794,7 @@ def plan_sweep(sweep: SweepSpec, out: Path, *, cache: Path, progress: bool = Fal
                     sequence=name, spec=spec, folder=folder, predictor=plan.spec, seed=seed,
                     schemes=plan.schemes, out=out / name / label / seed_label,
                     max_frames=sweep.max_frames, stride=sweep.stride, resolution=resolution,
-                    config=config, cache_frames=cache_frames,
+                    config=config,
                     metadata=_task_metadata(name, spec, folder, plan.spec, seed, sweep)))
     return tasks, plans
 
@@ -865,7 +866,7 @@ class SweepInterrupted(KeyboardInterrupt):
 def run_sweep(sweep: SweepSpec, out: str | Path, *, address: str | None = None,
               workers: int | None = None, reference: str = "conf",
               cache: str | Path | None = None, n_boot: int = 10000, confidence: float = 0.95,
-              command: str = "", cache_frames: int = 400,
+              command: str = "",
               progress: Callable[[int, int, int], None] | None = None,
               plan_progress: bool = False) -> dict:
     """Plan ``sweep``, run its unfinished tasks on Ray and write ``out/sweep.json`` and
@@ -882,7 +883,6 @@ def run_sweep(sweep: SweepSpec, out: str | Path, *, address: str | None = None,
         cache: folder of the synthetic sequences (default: ``run_tum``'s cache).
         n_boot, confidence: bootstrap resamples and interval coverage.
         command: the command line, written at the top of sweep.md.
-        cache_frames: predictions kept in memory per task.
         progress: ``(finished tasks, tasks, frames tracked)`` called as the sweep goes.
         plan_progress: progress bar while generating synthetic sequences.
 
@@ -897,8 +897,7 @@ def run_sweep(sweep: SweepSpec, out: str | Path, *, address: str | None = None,
     cache = Path(cache) if cache is not None else Path(_run_tum().DEFAULT_CACHE)
     if workers is not None and int(workers) < 1:
         raise SlamError(f"--workers must be >= 1, got {workers}")
-    tasks, plans = plan_sweep(sweep, out, cache=cache, progress=plan_progress,
-                              cache_frames=cache_frames)
+    tasks, plans = plan_sweep(sweep, out, cache=cache, progress=plan_progress)
     if not any(reference in plan.schemes for plan in plans.values()):
         runs = "; ".join(f"{k}: {', '.join(p.schemes)}" for k, p in plans.items())
         raise SlamError(f"--reference {reference!r} is run by no predictor of the sweep "
@@ -1118,8 +1117,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--n-boot", type=int, default=10000, help="bootstrap resamples")
     p.add_argument("--confidence", type=float, default=0.95, help="interval coverage")
     p.add_argument("--cache", help="folder of the synthetic sequences (default: run_tum's)")
-    p.add_argument("--cache-frames", type=int, default=400,
-                   help="predictions kept in memory and shared by the schemes of a task")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("-v", "--verbose", action="store_true", help="info logging")
     return p.parse_args(argv)
@@ -1149,7 +1146,7 @@ def main(argv=None) -> int:
 
         report = run_sweep(sweep, args.out, address=args.address, workers=args.workers,
                            reference=args.reference, cache=args.cache, n_boot=args.n_boot,
-                           confidence=args.confidence, cache_frames=args.cache_frames,
+                           confidence=args.confidence,
                            command=shlex.join(["python", "-m", "slam.sweep", *argv]),
                            progress=progress, plan_progress=not args.no_progress)
     except Trust3RError as exc:

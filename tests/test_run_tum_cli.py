@@ -172,17 +172,15 @@ def test_an_interrupt_stops_cleanly_with_the_partial_trajectory(synthetic_small,
     lines = [line for line in stderr.splitlines() if line.startswith("interrupted after")]
     assert len(lines) == 1, stderr[-3000:]
     line = lines[0]
-    assert " frames of scheme " in line and "partial trajectory in " in line, line
-    scheme = line.split(" frames of scheme ")[1].split()[0]
-    assert scheme in ("uniform", "sensor")
-    traj = Path(line.split("partial trajectory in ")[1].split(";")[0])
-    assert traj == out / scheme / "trajectory.txt"
+    # The schemes run in lockstep: every scheme's partial trajectory has the frames counted.
+    assert " frames of schemes uniform,sensor " in line, line
+    assert f"partial trajectories in {out}/<scheme>/trajectory.txt for uniform,sensor" in line
     frames = int(line.split("interrupted after ")[1].split()[0])
-    t, T = read_trajectory(traj)
-    assert abs(len(t) - frames) <= 1  # the signal may fall between a pose and its count
-    if scheme == "uniform":
-        assert frames >= 3
-    assert T.shape == (len(t), 4, 4)
+    assert frames >= 2  # 3 poses were in uniform's file; the count follows every scheme's step
+    for scheme in ("uniform", "sensor"):
+        t, T = read_trajectory(out / scheme / "trajectory.txt")
+        assert abs(len(t) - frames) <= 1  # the signal may fall between a pose and its count
+        assert T.shape == (len(t), 4, 4)
     assert "ATE" not in stdout  # no table: the run did not finish
     # The lock went with the process: the folder is free for the next run.
     with open(out / ".lock", "a+", encoding="utf-8") as lock:

@@ -1,5 +1,6 @@
-"""run_comparison predicts each frame once and shares it across schemes, without changing
-any scheme's result; CachedPredictor's counting, limit, checks and thread safety."""
+"""run_comparison runs the schemes in lockstep: each frame is predicted once and shared
+across schemes, without changing any scheme's result; CachedPredictor's counting, limit,
+checks and thread safety."""
 
 from __future__ import annotations
 
@@ -12,11 +13,12 @@ import pytest
 
 import slam.experiment as experiment
 from datasets.frame import Frame
-from datasets.tum import TumSequence
+from datasets.tum import TumSequence, read_trajectory
 from slam.config import PipelineConfig, with_scheme
 from slam.errors import SlamError
+from slam.evaluation import evaluate
 from slam.experiment import CachedPredictor, run_comparison
-from slam.pipeline import run_slam
+from slam.pipeline import run_lockstep, run_slam
 from uncertainty.prediction import Prediction
 from uncertainty.predictors import make_predictor
 
@@ -52,43 +54,67 @@ def uncached(sequence):
             for s in SCHEMES}
 
 
-def _spy_runs(monkeypatch):
-    runs = []
-    real = experiment.run_slam
-
-    def spy(*args, **kwargs):
-        res = real(*args, **kwargs)
-        runs.append(res)
-        return res
-
-    monkeypatch.setattr(experiment, "run_slam", spy)
-    return runs
-
-
-@pytest.mark.parametrize("cache_frames", [400, 5])
-def test_each_frame_is_predicted_once_and_results_equal_uncached_runs(
-        sequence, uncached, tmp_path, monkeypatch, cache_frames):
-    runs = _spy_runs(monkeypatch)
+def test_run_lockstep_equals_one_run_per_scheme(sequence, uncached, tmp_path):
     counting = CountingPredictor()
-    results = run_comparison(sequence, counting, SCHEMES, tmp_path, cache_frames=cache_frames)
-    calls = Counter(counting.indices)
-    assert sorted(calls) == list(range(N_FRAMES))
-    # Frames beyond the cache's limit are predicted by every scheme's run.
-    expected = {i: 1 if i < cache_frames else len(SCHEMES) for i in range(N_FRAMES)}
-    assert dict(calls) == expected
-    assert len(runs) == len(SCHEMES)
-    for scheme, res in zip(SCHEMES, runs):
+    configs = {s: with_scheme(PipelineConfig(), s) for s in SCHEMES}
+    runs = run_lockstep(sequence, counting, configs, out_dir=tmp_path)
+    assert Counter(counting.indices) == dict.fromkeys(range(N_FRAMES), 1)
+    assert list(runs) == list(SCHEMES)
+    for scheme, res in runs.items():
         ref = uncached[scheme]
         np.testing.assert_array_equal(res.timestamps, ref.timestamps)
         np.testing.assert_array_equal(res.T_w_c, ref.T_w_c)
-        assert res.keyframes == ref.keyframes
-    on_disk = json.loads((tmp_path / "results.json").read_text())["schemes"]
+        np.testing.assert_array_equal(res.covariances, ref.covariances)
+        assert res.keyframes == ref.keyframes and res.edges == ref.edges
+        t, T = read_trajectory(tmp_path / scheme / "trajectory.txt")
+        np.testing.assert_allclose(T, ref.T_w_c, atol=1e-6)  # the file's precision
+
+
+def test_each_frame_is_predicted_once_and_results_equal_uncached_runs(
+        sequence, uncached, tmp_path):
+    counting = CountingPredictor()
+    results = run_comparison(sequence, counting, SCHEMES, tmp_path)
+    # Frame 0 included: the scheme check's prediction is the run's.
+    assert Counter(counting.indices) == dict.fromkeys(range(N_FRAMES), 1)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["schemes_in_lockstep"] == list(SCHEMES)
     for scheme in SCHEMES:
-        assert on_disk[scheme]["ate_rmse"] == results[scheme]["ate_rmse"]
-        assert on_disk[scheme]["tracking_fps"] > 0
-    # Only the first run (and the scheme check on frame 0) pays for prediction.
-    if cache_frames >= N_FRAMES:
-        assert results[SCHEMES[1]]["predict_seconds"] == 0.0
+        ref = uncached[scheme]
+        m = evaluate(ref.timestamps, ref.T_w_c, *sequence.groundtruth)
+        assert results[scheme]["ate_rmse"] == pytest.approx(m.ate_rmse, abs=1e-9)
+        assert on_disk["schemes"][scheme]["ate_rmse"] == results[scheme]["ate_rmse"]
+        assert on_disk["schemes"][scheme]["tracking_fps"] > 0
+        # The shared prediction is counted once, in every scheme's own time.
+        assert results[scheme]["predict_seconds"] == results[SCHEMES[0]]["predict_seconds"]
+        assert results[scheme]["seconds"] > results[scheme]["predict_seconds"]
+
+
+def test_all_supported_schemes_when_none_are_named(sequence, tmp_path):
+    counting = CountingPredictor()
+    results = run_comparison(sequence, counting, None, tmp_path)
+    first = make_predictor("sensor").predict(sequence[0])
+    assert list(results) == list(experiment.compatible_schemes(first))
+    assert Counter(counting.indices) == dict.fromkeys(range(N_FRAMES), 1)
+
+
+def test_an_error_in_one_frame_leaves_every_partial_trajectory(sequence, tmp_path):
+    class FailsAt:
+        name = "sensor"
+
+        def __init__(self, k):
+            self.inner, self.k = make_predictor("sensor"), k
+
+        def predict(self, frame):
+            if frame.index == self.k:
+                raise SlamError(f"bad frame {frame.index}")
+            return self.inner.predict(frame)
+
+    configs = {s: with_scheme(PipelineConfig(prefetch=0), s) for s in SCHEMES}
+    with pytest.raises(SlamError, match="bad frame 6"):
+        run_lockstep(sequence, FailsAt(6), configs, out_dir=tmp_path)
+    for scheme in SCHEMES:
+        t, _ = read_trajectory(tmp_path / scheme / "trajectory.txt")
+        assert len(t) == 6
 
 
 def test_metadata_lands_in_the_results_header(sequence, tmp_path):
