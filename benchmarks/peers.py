@@ -1,9 +1,12 @@
 """Peer baselines: Open3D's own RGB-D odometry and ICP, run on the project's frames.
 
-Each peer is a plain function ``peer(frames, *, config=None, **opts) -> PeerTrajectory``
-registered by name in ``PEERS``; it consumes an iterable of ``datasets.frame.Frame`` once
-(streaming: at most three frames' prepared data are alive at a time) and returns the
-trajectory the benchmark scores with ``slam.evaluation.evaluate``. ``run_peer`` adds wall
+A peer is one row of ``PEER_SPECS``: its name -> (config class, registration class).
+``track_peer(name, frames, config=None, **opts)`` runs any row, and ``PEERS`` holds each
+as a plain function ``peer(frames, *, config=None, **opts) -> PeerTrajectory`` (also
+importable by name, e.g. ``o3d_rgbd_hybrid``). A peer consumes an iterable of
+``datasets.frame.Frame`` once (streaming: at most three frames' prepared data are alive
+at a time) and returns the trajectory the benchmark scores with
+``slam.evaluation.evaluate``. ``run_peer`` adds wall
 time, throughput and memory; ``python -m benchmarks.peers`` runs one peer on a TUM folder
 and writes a TUM trajectory.
 
@@ -113,6 +116,11 @@ class _Common:
                 f"depth_max ({self.depth_max} m) must exceed depth_min ({self.depth_min} m)"
             )
 
+    def new_keyframe(self, T_r_k: np.ndarray) -> bool:
+        """Whether a tracked frame at ``T_r_k`` from its reference becomes the reference:
+        always (frame to frame) unless a config says otherwise."""
+        return True
+
 
 @dataclass(frozen=True)
 class RgbdOdometryConfig(_Common):
@@ -145,6 +153,12 @@ class RgbdKeyframeConfig(RgbdOdometryConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_positive(self, ("keyframe_translation", "keyframe_rotation_deg"))
+
+    def new_keyframe(self, T_r_k: np.ndarray) -> bool:
+        """True when the frame is more than ``keyframe_translation`` or
+        ``keyframe_rotation_deg`` from the keyframe."""
+        dt, dr = pose_distance(np.eye(4), T_r_k)
+        return dt > self.keyframe_translation or dr > math.radians(self.keyframe_rotation_deg)
 
 
 @dataclass(frozen=True)
@@ -264,56 +278,6 @@ def odometry_option(config: RgbdOdometryConfig) -> o3d.pipelines.odometry.Odomet
         depth_min=float(config.depth_min),
         depth_max=float(config.depth_max),
     )
-
-
-def rgbd_odometry(
-    source: Frame,
-    target: Frame,
-    *,
-    init_T_target_source: np.ndarray | None = None,
-    config: RgbdOdometryConfig | None = None,
-) -> tuple[bool, np.ndarray]:
-    """Open3D hybrid RGB-D odometry of one pair.
-
-    Returns:
-        (success, T_target_source): (4, 4) float64 mapping ``source`` camera points into
-        the ``target`` camera frame, ``x_target = T x_source``; identity on failure.
-    """
-    config = config or RgbdOdometryConfig()
-    intrinsic = pinhole_intrinsic(target.K, target.width, target.height)
-    prep = _RgbdPeer(config, intrinsic)
-    init = np.eye(4) if init_T_target_source is None else np.asarray(init_T_target_source)
-    return prep.register(prep.prepare(source), prep.prepare(target), init)
-
-
-def icp_point_to_plane(
-    source: Frame,
-    target: Frame,
-    *,
-    init_T_target_source: np.ndarray | None = None,
-    config: IcpConfig | None = None,
-) -> tuple[bool, np.ndarray]:
-    """Open3D point-to-plane ICP of one pair; returns ``(success, T_target_source)`` as
-    ``rgbd_odometry`` does."""
-    config = config or IcpConfig()
-    prep = _IcpPeer(config, pinhole_intrinsic(target.K, target.width, target.height))
-    init = np.eye(4) if init_T_target_source is None else np.asarray(init_T_target_source)
-    return prep.register(prep.prepare(source), prep.prepare(target), init)
-
-
-def colored_icp(
-    source: Frame,
-    target: Frame,
-    *,
-    init_T_target_source: np.ndarray | None = None,
-    config: ColoredIcpConfig | None = None,
-) -> tuple[bool, np.ndarray]:
-    """Open3D multi-scale coloured ICP of one pair; returns ``(success, T_target_source)``
-    as ``rgbd_odometry`` does."""
-    config = config or ColoredIcpConfig()
-    prep = _ColoredIcpPeer(config, pinhole_intrinsic(target.K, target.width, target.height))
-    init = np.eye(4) if init_T_target_source is None else np.asarray(init_T_target_source)
-    return prep.register(prep.prepare(source), prep.prepare(target), init)
 
 
 class _RgbdPeer:
@@ -600,88 +564,135 @@ def track(
     )
 
 
-def o3d_rgbd_hybrid(
-    frames: Iterable[Frame], *, config: RgbdOdometryConfig | None = None, **opts
-) -> PeerTrajectory:
-    """Frame-to-frame Open3D hybrid RGB-D odometry; ``opts`` are ``RgbdOdometryConfig``
-    fields."""
-    cfg = _make_config(RgbdOdometryConfig, "o3d_rgbd_hybrid", config, opts)
+# --------------------------------------------------------------------------- registry
+
+
+class PeerSpec(NamedTuple):
+    """A peer: its options and its pairwise registration.
+
+    Attributes:
+        config: frozen dataclass of the options (a ``_Common`` subclass); its
+            ``new_keyframe(T_r_k)`` decides when a tracked frame becomes the reference.
+        registration: ``registration(config, intrinsic)`` -> a ``Registration``.
+        summary: one line for the docstring of the peer's function.
+    """
+
+    config: type
+    registration: Callable[[Any, o3d.camera.PinholeCameraIntrinsic], Registration]
+    summary: str
+
+
+#: Peer name -> (config class, registration class); ``PEERS`` and ``run_peer`` use it.
+PEER_SPECS: Mapping[str, PeerSpec] = MappingProxyType(
+    {
+        "o3d_rgbd_hybrid": PeerSpec(
+            RgbdOdometryConfig, _RgbdPeer, "Frame-to-frame Open3D hybrid RGB-D odometry."),
+        "o3d_rgbd_hybrid_kf": PeerSpec(
+            RgbdKeyframeConfig, _RgbdPeer,
+            "Frame-to-keyframe Open3D hybrid RGB-D odometry. A tracked frame becomes the "
+            "keyframe when it is more than ``keyframe_translation`` or "
+            "``keyframe_rotation_deg`` from the current one; when tracking against the "
+            "keyframe fails, the last tracked frame becomes the keyframe and the frame is "
+            "registered again."),
+        "o3d_icp_point_to_plane": PeerSpec(
+            IcpConfig, _IcpPeer, "Frame-to-frame Open3D point-to-plane ICP."),
+        "o3d_colored_icp": PeerSpec(
+            ColoredIcpConfig, _ColoredIcpPeer, "Frame-to-frame Open3D multi-scale coloured ICP."),
+    }
+)
+
+
+def track_peer(name: str, frames: Iterable[Frame], *, config: Any = None, **opts) -> PeerTrajectory:
+    """Run the registered peer ``name`` on ``frames``.
+
+    ``config`` is an instance of the peer's config class (or None for the defaults) and
+    ``opts`` replace its fields; an unknown peer or option is a ``BenchmarkError`` that
+    lists the valid ones.
+    """
+    if name not in PEER_SPECS:
+        raise BenchmarkError(f"unknown peer {name!r}; valid: {sorted(PEER_SPECS)}")
+    spec = PEER_SPECS[name]
+    cfg = _make_config(spec.config, name, config, opts)
     return track(
         frames,
-        make_registration=lambda intrinsic: _RgbdPeer(cfg, intrinsic),
-        new_keyframe=_always,
+        make_registration=lambda intrinsic: spec.registration(cfg, intrinsic),
+        new_keyframe=cfg.new_keyframe,
         max_step_translation=cfg.max_step_translation,
         max_step_rotation_deg=cfg.max_step_rotation_deg,
-        name="o3d_rgbd_hybrid",
-    )
-
-
-def o3d_rgbd_hybrid_kf(
-    frames: Iterable[Frame], *, config: RgbdKeyframeConfig | None = None, **opts
-) -> PeerTrajectory:
-    """Frame-to-keyframe Open3D hybrid RGB-D odometry; ``opts`` are ``RgbdKeyframeConfig``
-    fields. A tracked frame becomes the keyframe when it is more than
-    ``keyframe_translation`` or ``keyframe_rotation_deg`` from the current one; when
-    tracking against the keyframe fails, the last tracked frame becomes the keyframe and
-    the frame is registered again."""
-    cfg = _make_config(RgbdKeyframeConfig, "o3d_rgbd_hybrid_kf", config, opts)
-    max_t, max_r = cfg.keyframe_translation, math.radians(cfg.keyframe_rotation_deg)
-
-    def new_keyframe(T_kf_k: np.ndarray) -> bool:
-        dt, dr = pose_distance(np.eye(4), T_kf_k)
-        return dt > max_t or dr > max_r
-
-    return track(
-        frames,
-        make_registration=lambda intrinsic: _RgbdPeer(cfg, intrinsic),
-        new_keyframe=new_keyframe,
-        max_step_translation=cfg.max_step_translation,
-        max_step_rotation_deg=cfg.max_step_rotation_deg,
-        name="o3d_rgbd_hybrid_kf",
-    )
-
-
-def o3d_icp_point_to_plane(
-    frames: Iterable[Frame], *, config: IcpConfig | None = None, **opts
-) -> PeerTrajectory:
-    """Frame-to-frame Open3D point-to-plane ICP; ``opts`` are ``IcpConfig`` fields."""
-    cfg = _make_config(IcpConfig, "o3d_icp_point_to_plane", config, opts)
-    return track(
-        frames,
-        make_registration=lambda intrinsic: _IcpPeer(cfg, intrinsic),
-        new_keyframe=_always,
-        max_step_translation=cfg.max_step_translation,
-        max_step_rotation_deg=cfg.max_step_rotation_deg,
-        name="o3d_icp_point_to_plane",
-    )
-
-
-def o3d_colored_icp(
-    frames: Iterable[Frame], *, config: ColoredIcpConfig | None = None, **opts
-) -> PeerTrajectory:
-    """Frame-to-frame Open3D multi-scale coloured ICP; ``opts`` are ``ColoredIcpConfig``
-    fields."""
-    cfg = _make_config(ColoredIcpConfig, "o3d_colored_icp", config, opts)
-    return track(
-        frames,
-        make_registration=lambda intrinsic: _ColoredIcpPeer(cfg, intrinsic),
-        new_keyframe=_always,
-        max_step_translation=cfg.max_step_translation,
-        max_step_rotation_deg=cfg.max_step_rotation_deg,
-        name="o3d_colored_icp",
+        name=name,
     )
 
 
 PeerFn = Callable[..., PeerTrajectory]
 
-PEERS: Mapping[str, PeerFn] = MappingProxyType(
-    {
-        "o3d_rgbd_hybrid": o3d_rgbd_hybrid,
-        "o3d_rgbd_hybrid_kf": o3d_rgbd_hybrid_kf,
-        "o3d_icp_point_to_plane": o3d_icp_point_to_plane,
-        "o3d_colored_icp": o3d_colored_icp,
-    }
-)
+
+def _peer_function(name: str) -> PeerFn:
+    """``peer(frames, *, config=None, **opts)``: ``track_peer`` bound to ``name``."""
+    spec = PEER_SPECS[name]
+
+    def peer(frames: Iterable[Frame], *, config: Any = None, **opts) -> PeerTrajectory:
+        return track_peer(name, frames, config=config, **opts)
+
+    peer.__name__ = peer.__qualname__ = name
+    peer.__doc__ = f"{spec.summary} ``opts`` are ``{spec.config.__name__}`` fields."
+    return peer
+
+
+PEERS: Mapping[str, PeerFn] = MappingProxyType({name: _peer_function(name) for name in PEER_SPECS})
+o3d_rgbd_hybrid = PEERS["o3d_rgbd_hybrid"]
+o3d_rgbd_hybrid_kf = PEERS["o3d_rgbd_hybrid_kf"]
+o3d_icp_point_to_plane = PEERS["o3d_icp_point_to_plane"]
+o3d_colored_icp = PEERS["o3d_colored_icp"]
+
+
+def _register_pair(method: str, source: Frame, target: Frame, init_T_target_source, config):
+    """One pair through the registry's registration class of ``method``."""
+    spec = PEER_SPECS[method]
+    config = _make_config(spec.config, method, config, {})
+    prep = spec.registration(config, pinhole_intrinsic(target.K, target.width, target.height))
+    init = np.eye(4) if init_T_target_source is None else np.asarray(init_T_target_source)
+    return prep.register(prep.prepare(source), prep.prepare(target), init)
+
+
+def rgbd_odometry(
+    source: Frame,
+    target: Frame,
+    *,
+    init_T_target_source: np.ndarray | None = None,
+    config: RgbdOdometryConfig | None = None,
+) -> tuple[bool, np.ndarray]:
+    """Open3D hybrid RGB-D odometry of one pair.
+
+    Returns:
+        (success, T_target_source): (4, 4) float64 mapping ``source`` camera points into
+        the ``target`` camera frame, ``x_target = T x_source``; identity on failure.
+    """
+    return _register_pair("o3d_rgbd_hybrid", source, target, init_T_target_source, config)
+
+
+def icp_point_to_plane(
+    source: Frame,
+    target: Frame,
+    *,
+    init_T_target_source: np.ndarray | None = None,
+    config: IcpConfig | None = None,
+) -> tuple[bool, np.ndarray]:
+    """Open3D point-to-plane ICP of one pair; returns ``(success, T_target_source)`` as
+    ``rgbd_odometry`` does."""
+    return _register_pair("o3d_icp_point_to_plane", source, target, init_T_target_source,
+                          config)
+
+
+def colored_icp(
+    source: Frame,
+    target: Frame,
+    *,
+    init_T_target_source: np.ndarray | None = None,
+    config: ColoredIcpConfig | None = None,
+) -> tuple[bool, np.ndarray]:
+    """Open3D multi-scale coloured ICP of one pair; returns ``(success, T_target_source)``
+    as ``rgbd_odometry`` does."""
+    return _register_pair("o3d_colored_icp", source, target, init_T_target_source, config)
 
 
 def get_peer(name: str) -> PeerFn:

@@ -11,20 +11,25 @@ import numpy as np
 import pytest
 
 from benchmarks.peers import (
+    PEER_SPECS,
     PEERS,
     BenchmarkError,
     ColoredIcpConfig,
     IcpConfig,
+    RgbdKeyframeConfig,
     RgbdOdometryConfig,
     colored_icp,
     get_peer,
     icp_point_to_plane,
     main,
+    o3d_colored_icp,
+    o3d_icp_point_to_plane,
     o3d_rgbd_hybrid,
     o3d_rgbd_hybrid_kf,
     rgbd_odometry,
     run_peer,
     track,
+    track_peer,
 )
 from datasets.frame import Frame
 from slam.geometry import pose_distance, se3_exp, se3_inv, transform, unproject
@@ -312,6 +317,41 @@ def test_unknown_peer_and_options_are_errors_that_list_valid_ones(room_frames):
         IcpConfig(voxel_size=0.0)
     with pytest.raises(BenchmarkError, match="no frames"):
         o3d_rgbd_hybrid([])
+
+
+def test_the_registry_is_the_one_source_of_peers_and_their_configs(room_frames):
+    assert set(PEERS) == set(PEER_SPECS) == {
+        "o3d_rgbd_hybrid", "o3d_rgbd_hybrid_kf", "o3d_icp_point_to_plane", "o3d_colored_icp"}
+    named = {"o3d_rgbd_hybrid": o3d_rgbd_hybrid, "o3d_rgbd_hybrid_kf": o3d_rgbd_hybrid_kf,
+             "o3d_icp_point_to_plane": o3d_icp_point_to_plane,
+             "o3d_colored_icp": o3d_colored_icp}
+    for name, fn in named.items():
+        assert PEERS[name] is fn and get_peer(name) is fn and fn.__name__ == name
+        assert PEER_SPECS[name].config.__name__ in fn.__doc__
+    assert PEER_SPECS["o3d_rgbd_hybrid_kf"].config is RgbdKeyframeConfig
+    # A config of another peer's class is an error naming the expected class.
+    with pytest.raises(BenchmarkError, match="o3d_icp_point_to_plane: config must be a IcpConfig"):
+        o3d_icp_point_to_plane(room_frames, config=RgbdOdometryConfig())
+    with pytest.raises(BenchmarkError, match="config must be a ColoredIcpConfig"):
+        colored_icp(room_frames[1], room_frames[0], config=IcpConfig())
+    with pytest.raises(BenchmarkError, match="unknown peer 'icp'; valid: "):
+        track_peer("icp", room_frames)
+    # The generic runner with a config object equals the named function with options.
+    a = track_peer("o3d_rgbd_hybrid", room_frames[:3],
+                   config=RgbdOdometryConfig(iterations=(10, 5, 3)))
+    b = o3d_rgbd_hybrid(room_frames[:3], iterations=(10, 5, 3))
+    np.testing.assert_allclose(a.T_w_c, b.T_w_c, atol=1e-6)  # Open3D sums in threads
+
+
+def test_keyframe_rule_of_the_configs():
+    kf = RgbdKeyframeConfig(keyframe_translation=0.05, keyframe_rotation_deg=5.0)
+    assert not kf.new_keyframe(_pose(0, 0, 0, 0.04, 0, 0))
+    assert kf.new_keyframe(_pose(0, 0, 0, 0.0, 0.06, 0))
+    assert not kf.new_keyframe(_pose(0, 4.9, 0, 0, 0, 0))
+    assert kf.new_keyframe(_pose(5.1, 0, 0, 0, 0, 0))
+    # The frame-to-frame peers take every tracked frame as the next reference.
+    assert RgbdOdometryConfig().new_keyframe(np.eye(4))
+    assert IcpConfig().new_keyframe(np.eye(4)) and ColoredIcpConfig().new_keyframe(np.eye(4))
 
 
 def test_frames_of_different_size_are_an_error(room_frames):
