@@ -237,17 +237,6 @@ def test_camera_sources(tmp_path, caplog):
         SevenScenesSequence(bad)
 
 
-def test_ground_truth_scores_with_slam_evaluation(tmp_path):
-    # The TUM-form ground truth is what slam.evaluation takes: its own poses score 0.
-    from slam import evaluation
-
-    poses = random_poses(8)
-    seq = SevenScenesSequence(make_seven_scenes(tmp_path, 8, poses=poses), first_frame=2)
-    est = np.stack([f.T_w_c for f in seq])
-    result = evaluation.ate(seq.timestamps, est, *seq.groundtruth)
-    assert result.rmse < 1e-9
-
-
 # --------------------------------------------------------------------------- open_sequence
 
 

@@ -19,6 +19,7 @@ from evo.tools import file_interface
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from datasets.seven_scenes import SevenScenesSequence
 from slam.errors import EvaluationError
 from slam.evaluation import (
     COLUMNS,
@@ -33,6 +34,7 @@ from slam.evaluation import (
 )
 from slam.geometry import se3_exp
 from slam.results_io import write_json_atomic, write_text_atomic
+from tests.datasets.test_seven_scenes import make_seven_scenes, random_poses
 
 # ------------------------------------------------------------------ helpers
 
@@ -484,3 +486,12 @@ def test_write_text_atomic(tmp_path):
     assert os.listdir(tmp_path) == ["table.md"]
     with pytest.raises(FileNotFoundError):
         write_text_atomic(tmp_path / "missing" / "x.md", "x")
+
+
+def test_seven_scenes_ground_truth_scores_zero_against_itself(tmp_path):
+    # The TUM-form ground truth is what slam.evaluation takes: its own poses score 0.
+    poses = random_poses(8)
+    seq = SevenScenesSequence(make_seven_scenes(tmp_path, 8, poses=poses), first_frame=2)
+    est = np.stack([f.T_w_c for f in seq])
+    result = ate(seq.timestamps, est, *seq.groundtruth)
+    assert result.rmse < 1e-9
