@@ -40,18 +40,6 @@ LAYER_NAMES = {0: "datasets", 1: "uncertainty", 2: "slam", 3: "top level"}
 TEST_LAYERS: dict[str, int] = {"datasets": 0, "uncertainty": 1, "slam": 2, "benchmarks": 3}
 ROOT_TEST_HELPERS = ("tests", "tests.conftest")
 
-#: Known layer violations in files owned by others (issue 11), each "src -> dst". The guard
-#: test fails on any violation not listed; the strict xfail fails once these are fixed, so
-#: the list is emptied then.
-KNOWN_LAYER_VIOLATIONS: frozenset[str] = frozenset({
-    "tests.datasets.test_seven_scenes -> slam.evaluation",
-    "tests.slam.test_map_fusion -> run_tum",
-    "tests.slam.test_rerun_log -> run_tum",
-})
-#: Known cycles (each as its sorted module set), same protocol.
-KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset()
-
-
 @dataclass(frozen=True)
 class Edge:
     """One import statement from project module ``src`` of project module ``dst``.
@@ -384,18 +372,10 @@ def test_the_real_tree_has_edges_on_every_layer(real_edges):
 
 
 def test_no_import_cycles_between_project_modules(real_edges):
-    cycles = [c for c in find_cycles(real_edges)
-              if frozenset(e.src for e in c) not in KNOWN_CYCLES]
+    cycles = find_cycles(real_edges)
     assert not cycles, "\n".join(map(format_cycle, cycles))
 
 
-def test_no_new_layer_violations(real_edges):
-    new = [v for v in layer_violations(real_edges) if _key(v) not in KNOWN_LAYER_VIOLATIONS]
-    assert not new, "\n".join(new)
-
-
-@pytest.mark.xfail(strict=True, reason="known violations in files of other owners: "
-                   + "; ".join(sorted(KNOWN_LAYER_VIOLATIONS)) + "; cycles: "
-                   + ("; ".join(", ".join(sorted(c)) for c in KNOWN_CYCLES) or "none"))
-def test_the_known_violations_are_fixed(real_edges):
-    assert not layer_violations(real_edges) and not find_cycles(real_edges)
+def test_no_layer_violations(real_edges):
+    violations = layer_violations(real_edges)
+    assert not violations, "\n".join(violations)
