@@ -28,9 +28,9 @@ import sys
 import threading
 from pathlib import Path
 
+from datasets.defaults import DEFAULT_CACHE, DEFAULT_SYNTHETIC, default_folder, default_sequence
+
 REPO = Path(__file__).resolve().parent
-DEFAULT_CACHE = REPO / "cache"
-DEFAULT_SYNTHETIC = {"frames": 660, "seed": 7}  # ~22 s: the path closes its loop
 MIN_SIDE, MAX_SIDE = 32, 4096  # --resolution bounds, pixels per side
 LOCK_NAME = ".lock"
 
@@ -212,32 +212,6 @@ def _release(lock) -> None:
     lock.close()
 
 
-def synthetic_folder(cache: Path, frames: int, seed: int | None = None) -> Path:
-    """Folder of the generated default sequence (``default_sequence``) for these settings."""
-    seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
-    return cache / f"synthetic_seed{seed}_{frames}f"
-
-
-def default_sequence(cache: Path, frames: int, progress: bool, seed: int | None = None) -> Path:
-    """Generate (once) the embedded default synthetic sequence (or another ``seed``'s) and
-    return its folder."""
-    from datasets import synthetic
-
-    seed = DEFAULT_SYNTHETIC["seed"] if seed is None else int(seed)
-    folder = synthetic_folder(cache, frames, seed)
-    bar = None
-    if progress and not (folder / synthetic.COMPLETE_MARKER).is_file():
-        from tqdm import tqdm
-
-        bar = tqdm(total=frames, desc="synthetic", unit="frame")
-    try:
-        return synthetic.cached_sequence(folder, frames=frames, seed=seed,
-                                         progress=(lambda n: bar.update(1)) if bar else None)
-    finally:
-        if bar:
-            bar.close()
-
-
 class Interrupted(KeyboardInterrupt):
     """Raised in the main thread by SIGINT / SIGTERM; ``signum`` is the signal."""
 
@@ -320,23 +294,17 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
-    from datasets.errors import Trust3RError
+    from datasets.cli import run_cli
 
     progress = Progress(bars=not args.no_progress)
-    try:
+
+    def body(_argv) -> int:
+        # SIGINT / SIGTERM raise Interrupted (exit 128 + signal); a signal in the very moment
+        # the handlers are swapped is a plain KeyboardInterrupt (130), same message.
         with _interrupts():
-            try:
-                return _run(args, progress)
-            except Trust3RError as exc:
-                print(f"error: {exc}", file=sys.stderr)
-                return 1
-            except KeyboardInterrupt as exc:
-                signum = getattr(exc, "signum", int(signal.SIGINT))
-                print(progress.interrupted_message(), file=sys.stderr)
-                return 128 + signum
-    except KeyboardInterrupt:  # a signal in the very moment the handlers were swapped
-        print(progress.interrupted_message(), file=sys.stderr)
-        return 130
+            return _run(args, progress)
+
+    return run_cli(body, argv, interrupted=lambda exc: progress.interrupted_message())
 
 
 def _run(args, progress: Progress) -> int:
@@ -347,7 +315,7 @@ def _run(args, progress: Progress) -> int:
 
     resolution, schemes = check_options(args)  # before any file is touched
     if args.sequence is None:
-        folder = synthetic_folder(Path(args.cache), args.synthetic_frames)
+        folder = default_folder(Path(args.cache), args.synthetic_frames)
     else:
         folder = Path(args.sequence)
     # The default DIR is outputs/<sequence name>, the name being the folder's (TumSequence.name).

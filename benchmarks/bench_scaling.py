@@ -61,7 +61,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from slam.errors import Trust3RError  # noqa: E402
+from datasets.cli import run_cli  # noqa: E402
 
 log = logging.getLogger("bench_scaling")
 
@@ -240,6 +240,7 @@ def synthetic_correspondences(T_i_j: np.ndarray, K: np.ndarray, size: tuple[int,
     residual for the right perturbation T_i_j exp(xi), xi = [omega, v]: J = [-R [p]_x, R]
     (the backend's dense factor does not read it; a between summary would).
     """
+    from datasets.sensor_model import kinect_axial_sigma
     from slam.geometry import transform
     from slam.types import Correspondences
 
@@ -249,7 +250,7 @@ def synthetic_correspondences(T_i_j: np.ndarray, K: np.ndarray, size: tuple[int,
     p_j = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
     q_true = transform(T_i_j, p_j)
     z_i = np.maximum(q_true[:, 2], 0.3)
-    sigma = np.stack([0.0015 * z_i, 0.0015 * z_i, 0.0012 + 0.0019 * (z_i - 0.4) ** 2], axis=1)
+    sigma = np.stack([0.0015 * z_i, 0.0015 * z_i, kinect_axial_sigma(z_i)], axis=1)
     q_i = q_true + rng.normal(size=(m, 3)) * sigma
     sqrt_info = np.zeros((m, 3, 3))
     sqrt_info[:, [0, 1, 2], [0, 1, 2]] = 1.0 / sigma
@@ -609,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
             tmp.replace(json_path)
         return write
 
-    try:
+    def body(_argv) -> int:
         folder = sequence_folder(args.cache, args.max_frames)
         if "lengths" in parts:
             lengths = sorted({min(int(n), args.max_frames) for n in args.lengths.split(",")})
@@ -626,14 +627,13 @@ def main(argv: list[str] | None = None) -> int:
                 keyframes = 4 * (rows[-1]["keyframes"] if rows else args.max_frames // 30)
             every = [int(x) for x in args.loop_every.split(",") if x]
             save("backend")(backend_part(folder, keyframes, every, on_row=save("backend")))
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    print_tables(results)
-    for path in write_plots(results, args.out):
-        print(f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path}")
-    print(f"wrote {json_path}")
-    return 0
+        print_tables(results)
+        for path in write_plots(results, args.out):
+            print(f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path}")
+        print(f"wrote {json_path}")
+        return 0
+
+    return run_cli(body, argv)
 
 
 if __name__ == "__main__":

@@ -47,7 +47,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from datasets.errors import Trust3RError  # noqa: E402
+from datasets.cli import run_cli  # noqa: E402
 from slam.errors import SlamError  # noqa: E402
 
 # The spec syntax, the resumable-task check and the statistics are shared with the Ray
@@ -206,11 +206,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return run(args, command=shlex.join(["python", "benchmarks/compare_schemes.py", *argv]))
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    command = shlex.join(["python", "benchmarks/compare_schemes.py", *argv])
+    return run_cli(lambda _argv: run(args, command=command), argv)
 
 
 def run(args, *, command: str) -> int:

@@ -61,6 +61,7 @@ from typing import Any, NamedTuple, Protocol
 import numpy as np
 import open3d as o3d
 
+from datasets.cli import run_cli
 from datasets.errors import Trust3RError
 from datasets.frame import Frame
 from slam.geometry import pose_distance, se3_inv
@@ -855,7 +856,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from datasets.tum import TumSequence, write_trajectory
     from slam.evaluation import evaluate
 
-    try:
+    def body(_argv) -> int:
         seq = TumSequence(
             args.sequence,
             resize=args.resolution,
@@ -885,10 +886,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.json:
             with open(args.json, "w", encoding="utf-8") as fh:
                 json.dump(report, fh, indent=2)
-    except Trust3RError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        return 0
+
+    return run_cli(body, argv)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,8 @@ import yaml
 
 from datasets import tum
 from datasets.camera import TUM_DEFAULT_INTRINSICS, TUM_DEPTH_SCALE, CameraIntrinsics
-from datasets.errors import DatasetError, Trust3RError
+from datasets.cli import run_cli
+from datasets.errors import DatasetError
 from datasets.sensor_model import KinectConfig, kinect_axial_sigma, simulate_kinect_depth
 from datasets.synthetic_scene import (
     CameraTrajectory,
@@ -489,20 +490,20 @@ def main(argv: list[str] | None = None) -> int:
             bars.append(tqdm(total=args.frames, initial=0, unit="frame", desc="synthetic"))
         bars[0].update(n)
 
-    try:
-        config = SyntheticConfig(width=args.width, height=args.height, fps=args.fps,
-                                 sensor_noise=not args.no_sensor_noise)
-        out = generate_sequence(args.out_dir, frames=args.frames, seed=args.seed,
-                                config=config, progress=progress, overwrite=args.overwrite)
-    except Trust3RError as exc:
-        for bar in bars:
-            bar.close()
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    for bar in bars:
-        bar.close()
-    print(out)
-    return 0
+    def body(_argv) -> int:
+        try:
+            config = SyntheticConfig(width=args.width, height=args.height, fps=args.fps,
+                                     sensor_noise=not args.no_sensor_noise)
+            out = generate_sequence(args.out_dir, frames=args.frames, seed=args.seed,
+                                    config=config, progress=progress,
+                                    overwrite=args.overwrite)
+        finally:
+            for bar in bars:
+                bar.close()
+        print(out)
+        return 0
+
+    return run_cli(body, argv)
 
 
 __all__ = [

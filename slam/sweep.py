@@ -60,6 +60,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from datasets import defaults
+from datasets.cli import run_cli
 from datasets.errors import Trust3RError
 from slam.errors import ConfigError, SlamError
 
@@ -177,25 +179,9 @@ def open_spec(spec: SequenceSpec, *, folder: Path, max_frames: int | None,
 
 
 def synthetic_folder(cache: Path, seed: int, frames: int, progress: bool) -> Path:
-    """The synthetic sequence ``seed``/``frames``, generated once into ``cache`` by
-    ``run_tum.default_sequence`` (its cache layout and lock)."""
-    return _run_tum().default_sequence(Path(cache), frames, progress, seed=seed)
-
-
-def _run_tum():
-    # run_tum.py sits at the repository root, outside the installed packages.
-    if "run_tum" in sys.modules:
-        return sys.modules["run_tum"]
-    import importlib.util
-
-    path = REPO / "run_tum.py"
-    if not path.is_file():
-        raise SlamError(f"synthetic sequences need {path} (a source checkout of the project)")
-    spec = importlib.util.spec_from_file_location("run_tum", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["run_tum"] = module
-    spec.loader.exec_module(module)
-    return module
+    """The synthetic sequence ``seed``/``frames``, generated once into ``cache``
+    (``datasets.defaults.default_sequence``: the cache layout and lock of run_tum.py)."""
+    return defaults.default_sequence(Path(cache), frames, progress, seed=seed)
 
 
 def make_seeded_predictor(name: str, seed: int, options: dict | None = None):
@@ -894,7 +880,7 @@ def run_sweep(sweep: SweepSpec, out: str | Path, *, address: str | None = None,
         SweepInterrupted: Ctrl-C; sweep.json then holds what finished.
     """
     out = Path(out).resolve()
-    cache = Path(cache) if cache is not None else Path(_run_tum().DEFAULT_CACHE)
+    cache = Path(cache) if cache is not None else defaults.DEFAULT_CACHE
     if workers is not None and int(workers) < 1:
         raise SlamError(f"--workers must be >= 1, got {workers}")
     tasks, plans = plan_sweep(sweep, out, cache=cache, progress=plan_progress)
@@ -1128,7 +1114,9 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     bar = None
-    try:
+
+    def body(_argv) -> int:
+        nonlocal bar
         sweep = load_spec(args.spec)
         progress = None
         if not args.no_progress:
@@ -1144,34 +1132,34 @@ def main(argv=None) -> int:
                 bar.set_postfix_str(f"{frames} frames, {rate:.1f} frames/s", refresh=False)
                 bar.refresh()
 
-        report = run_sweep(sweep, args.out, address=args.address, workers=args.workers,
-                           reference=args.reference, cache=args.cache, n_boot=args.n_boot,
-                           confidence=args.confidence,
-                           command=shlex.join(["python", "-m", "slam.sweep", *argv]),
-                           progress=progress, plan_progress=not args.no_progress)
-    except Trust3RError as exc:
-        if bar is not None:
-            bar.close()
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except SweepInterrupted as exc:
-        if bar is not None:
-            bar.close()
-        counts = ", ".join(f"{n} {k}" for k, n in exc.report["counts"].items())
-        print(f"interrupted: {counts}; finished tasks are in {args.out}, "
-              f"{args.out}/sweep.json lists them (rerun to resume)", file=sys.stderr)
-        return 130
-    if bar is not None:
-        bar.close()
-    out = Path(args.out)
-    print((out / "sweep.md").read_text())
-    print(f"written: {out}/sweep.json, {out}/sweep.md")
-    failed = report["counts"].get("failed", 0)
-    if failed:  # the others finished; a rerun retries only these
-        print(f"error: {count(failed, 'task')} of {len(report['tasks'])} failed; their "
-              f"errors are in {out}/sweep.json", file=sys.stderr)
-        return 1
-    return 0
+        try:
+            report = run_sweep(sweep, args.out, address=args.address, workers=args.workers,
+                               reference=args.reference, cache=args.cache, n_boot=args.n_boot,
+                               confidence=args.confidence,
+                               command=shlex.join(["python", "-m", "slam.sweep", *argv]),
+                               progress=progress, plan_progress=not args.no_progress)
+        finally:
+            if bar is not None:
+                bar.close()
+        out = Path(args.out)
+        print((out / "sweep.md").read_text())
+        print(f"written: {out}/sweep.json, {out}/sweep.md")
+        failed = report["counts"].get("failed", 0)
+        if failed:  # the others finished; a rerun retries only these
+            print(f"error: {count(failed, 'task')} of {len(report['tasks'])} failed; their "
+                  f"errors are in {out}/sweep.json", file=sys.stderr)
+            return 1
+        return 0
+
+    def interrupted(exc) -> str:
+        report = getattr(exc, "report", None)
+        if report is None:
+            return "interrupted"
+        counts = ", ".join(f"{n} {k}" for k, n in report["counts"].items())
+        return (f"interrupted: {counts}; finished tasks are in {args.out}, "
+                f"{args.out}/sweep.json lists them (rerun to resume)")
+
+    return run_cli(body, argv, interrupted=interrupted)
 
 
 if __name__ == "__main__":

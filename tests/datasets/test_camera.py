@@ -7,20 +7,24 @@ are tested with the TUM reader in ``test_tum.py``.)
 
 from __future__ import annotations
 
+import logging
 import re
 
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from datasets.camera import (
     FREIBURG_INTRINSICS,
     TUM_DEFAULT_INTRINSICS,
     TUM_DEPTH_SCALE,
     CameraIntrinsics,
+    intrinsics_for_sequence,
+    load_intrinsics,
     unproject,
 )
-from datasets.errors import CalibrationError, DatasetError
+from datasets.errors import CalibrationError, DatasetError, DatasetFileNotFoundError
 
 CAM = CameraIntrinsics(517.3, 516.5, 318.6, 255.3, dist=(0.26, -0.95, -0.005, 0.003, 1.16))
 
@@ -140,3 +144,60 @@ def test_unproject_inverts_the_pinhole_projection():
     norm = cv2.undistortPoints(np.stack([u, v], -1)[:, None].astype(np.float64), cam.K,
                                np.zeros(5))[:, 0]
     np.testing.assert_allclose(pts[ok][:, :2] / pts[ok][:, 2:], norm, atol=2e-6)
+
+
+# ------------------------------------------------- known cameras, scaling, intrinsics files
+
+
+def test_intrinsics_from_folder_name(caplog):
+    for name, expected in [
+        ("rgbd_dataset_freiburg1_desk", (517.3, 516.5, 318.6, 255.3,
+                                         (0.2624, -0.9531, -0.0054, 0.0026, 1.1633))),
+        ("rgbd_dataset_freiburg2_xyz", (520.9, 521.0, 325.1, 249.7,
+                                        (0.2312, -0.7849, -0.0033, -0.0001, 0.9172))),
+        ("fr3_office", (535.4, 539.2, 320.1, 247.6, (0.0,) * 5)),
+    ]:
+        cam, known = intrinsics_for_sequence(name)
+        assert known and (cam.fx, cam.fy, cam.cx, cam.cy, cam.dist) == expected
+    with caplog.at_level(logging.WARNING, logger="datasets.camera"):
+        cam, known = intrinsics_for_sequence("my_sequence_fr12")
+    assert not known and (cam.fx, cam.fy, cam.cx, cam.cy) == (525.0, 525.0, 319.5, 239.5)
+    assert not cam.has_distortion and "default" in caplog.text
+
+
+def test_scaled_maps_pixel_edges():
+    cam = CameraIntrinsics(517.3, 516.5, 318.6, 255.3)
+    small = cam.scaled(320, 240)
+    # A point at full-res pixel u lands at (u + 0.5) / 2 - 0.5 in the half-size image.
+    X = np.array([0.3, -0.2, 1.7])
+    u, v = (cam.K @ X)[:2] / X[2]
+    u2, v2 = (small.K @ X)[:2] / X[2]
+    assert u2 == pytest.approx((u + 0.5) / 2 - 0.5) and v2 == pytest.approx((v + 0.5) / 2 - 0.5)
+    assert (small.width, small.height, small.dist) == (320, 240, cam.dist)
+
+
+def test_intrinsics_files(tmp_path):
+    cam = CameraIntrinsics(500.0, 501.0, 320.0, 240.0, 640, 480, (0.1, 0, 0, 0, 0), 1000.0)
+    assert CameraIntrinsics.from_dict(cam.to_dict()) == cam
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cam.to_dict()))
+    (tmp_path / "c.json").write_text(
+        '{"fx": 500, "fy": 501, "cx": 320, "cy": 240, "width": 640, "height": 480, '
+        '"dist": [0.1, 0, 0, 0, 0], "depth_scale": 1000}'
+    )
+    assert load_intrinsics(tmp_path / "c.yaml") == cam == load_intrinsics(tmp_path / "c.json")
+    (tmp_path / "bad.yaml").write_text("fx: 1\nfy: 1\ncx: 1\ncy: 1\nwidth: 4\nheight: 4\nfov: 3\n")
+    with pytest.raises(CalibrationError, match="fov") as info:
+        load_intrinsics(tmp_path / "bad.yaml")
+    assert "bad.yaml" in str(info.value)
+    for text, match in [
+        ("fx: 1\n", "missing"),
+        ("[1, 2]\n", "mapping"),
+        ("fx: 1\nfy: 1\ncx: 1\ncy: 1\nwidth: 4\nheight: 4\ndist: [1, 2]\n", "dist"),
+        ("fx: -1\nfy: 1\ncx: 1\ncy: 1\nwidth: 4\nheight: 4\n", "fx"),
+        ("fx: [\n", "valid"),
+    ]:
+        (tmp_path / "x.yaml").write_text(text)
+        with pytest.raises(CalibrationError, match=match):
+            load_intrinsics(tmp_path / "x.yaml")
+    with pytest.raises(DatasetFileNotFoundError):
+        load_intrinsics(tmp_path / "none.yaml")
