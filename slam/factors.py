@@ -13,8 +13,9 @@ Jacobians are w.r.t. right perturbations ``T_w_x <- T_w_x exp(xi)``, ``xi = [ome
 
     dr_k/dxi_j = R_i_j [-[p_k]x, I]          dr_k/dxi_i = [[y_k]x, -I]
 
-The whole edge is ONE ``gtsam.CustomFactor`` with a unit noise model of dimension 3M: the
-whitening happens inside the factor, vectorised over points.
+The whole edge is ONE ``gtsam.CustomFactor``: the whitening happens inside the factor,
+vectorised over points, and its linearisation is compressed from 3M rows to the 13 of an
+equivalent QR factor (``custom_factor``), which is all iSAM2 has to keep per edge.
 
 Robust kernels (per point and per edge) are applied by iteratively reweighted least squares
 inside the factor, exactly as ``gtsam.noiseModel.Robust`` does for a whole factor: when GTSAM
@@ -269,6 +270,7 @@ def dense_pair_factor(
     edge_robust: str | RobustKernel | None = None,
     edge_k: float = 3.0,
     T_i_j_ref: np.ndarray | None = None,
+    compress: bool = True,
 ) -> gtsam.CustomFactor:
     """One vectorised ``gtsam.CustomFactor`` on (key_i, key_j) holding all M correspondences.
 
@@ -281,36 +283,60 @@ def dense_pair_factor(
         scale: information deflation (> 0), e.g. ``1 / n_eff``.
         edge_robust, edge_k, T_i_j_ref: optional kernel on the edge's 6-DoF Mahalanobis
             distance (loop closures); see ``DensePairResidual``.
+        compress: linearise to the 13-row QR equivalent (``custom_factor``).
 
     Returns:
-        CustomFactor with noise model ``Unit(3M)``; ``error = scale * sum_k rho(||e_k||)``
-        (``0.5 scale sum ||e_k||^2`` without kernels). Only the given arrays are held.
+        CustomFactor, compressed to 13 rows (``custom_factor``); ``error = scale * sum_k
+        rho(||e_k||)`` (``0.5 scale sum ||e_k||^2`` without kernels). Only the given arrays
+        are held.
     """
     residual = DensePairResidual(
         corr, robust=robust, k=k, scale=scale,
         edge_robust=edge_robust, edge_k=edge_k, T_i_j_ref=T_i_j_ref,
     )  # fmt: skip
-    return custom_factor(key_i, key_j, residual)
+    return custom_factor(key_i, key_j, residual, compress=compress)
 
 
-def custom_factor(key_i: int, key_j: int, residual: DensePairResidual) -> gtsam.CustomFactor:
-    """Wrap a ``DensePairResidual`` as a ``CustomFactor`` on (key_i, key_j), ``Unit(3M)`` noise.
+#: Rows of a compressed dense factor: its two 6-DoF Jacobians and the residual.
+COMPRESSED_ROWS = 13
+
+
+def custom_factor(key_i: int, key_j: int, residual: DensePairResidual, *,
+                  compress: bool = True) -> gtsam.CustomFactor:
+    """Wrap a ``DensePairResidual`` as a ``CustomFactor`` on (key_i, key_j).
+
+    ``compress=False``: the factor returns the 3M whitened residuals (``Unit(3M)`` noise).
+    ``compress=True`` (the backend's): the same factor in 13 rows. Where GTSAM linearises,
+    the stacked ``[J_i J_j e]`` (3M, 13) is replaced by the R of its QR decomposition:
+    with ``[J e] = Q R``, ``||J dx + e||^2 = ||R_J dx + r||^2`` for every ``dx``, so the
+    linear factor (information, gradient and error) is the same, while the Gaussian factor
+    iSAM2 keeps for every edge is 13 x 12 instead of 3M x 12 (0.58 MB per 2000-point edge:
+    what made the backend of eight schemes in lockstep cost most of its memory). Where GTSAM
+    only asks for the error, the residual is returned as its norm in the first row. Edges
+    with fewer than 13 residual rows are not compressed.
 
     The closure holds the residual (and its arrays) for the factor's lifetime.
     """
+    rows = COMPRESSED_ROWS if compress and residual.dim > COMPRESSED_ROWS else residual.dim
 
     def error_func(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
         keys = this.keys()
         T_w_i = values.atPose3(keys[0]).matrix()
         T_w_j = values.atPose3(keys[1]).matrix()
         out, J_i, J_j = residual.evaluate(T_w_i, T_w_j, jacobians=H is not None)
-        if H is not None:
-            H[0], H[1] = J_i, J_j
-        return out
+        if rows == residual.dim:
+            if H is not None:
+                H[0], H[1] = J_i, J_j
+            return out
+        if H is None:
+            short = np.zeros(rows)
+            short[0] = np.linalg.norm(out)
+            return short
+        R = np.linalg.qr(np.concatenate([J_i, J_j, out[:, None]], axis=1), mode="r")
+        H[0], H[1] = np.ascontiguousarray(R[:, :6]), np.ascontiguousarray(R[:, 6:12])
+        return np.ascontiguousarray(R[:, 12])
 
-    return gtsam.CustomFactor(
-        gtsam.noiseModel.Unit.Create(residual.dim), [key_i, key_j], error_func
-    )
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), [key_i, key_j], error_func)
 
 
 def gauss_newton_information(

@@ -93,8 +93,45 @@ def test_error_is_robust_sum_of_whitened_point_residuals(rng, robust):
         e = S @ (T_i_j[:3, :3] @ p + T_i_j[:3, 3] - q)
         d = float(np.sqrt(e @ e))
         expected += 0.5 * d * d if ref is None else ref.loss(d)
-    assert factor.dim() == 3 * len(corr)
+    assert factor.dim() == 13  # compressed (see test_compressed_factor_is_the_same_quadratic)
     assert factor.error(values_of(T_w_i, T_w_j)) == pytest.approx(scale * expected, rel=1e-10)
+    full = dense_pair_factor(KI, KJ, corr, robust=robust, k=k, scale=scale, compress=False)
+    assert full.dim() == 3 * len(corr)
+    assert full.error(values_of(T_w_i, T_w_j)) == pytest.approx(scale * expected, rel=1e-10)
+
+
+@pytest.mark.parametrize(("robust", "edge_robust"), [(None, None), ("huber", "cauchy")])
+def test_compressed_factor_is_the_same_quadratic(rng, robust, edge_robust):
+    """The 13-row QR form has GTSAM's error, information A^T A, gradient A^T b and b^T b of
+    the 3M-row factor at any linearisation point, and the same LM solution."""
+    T_w_i, T_w_j = random_pose(rng), random_pose(rng)
+    T_i_j = se3_inv(T_w_i) @ T_w_j
+    corr = make_corr(rng, T_i_j @ random_pose(rng, 0.02, 0.03), 300, noise=0.01, outliers=0.1)
+    kw = dict(robust=robust, k=2.0, scale=0.3, edge_robust=edge_robust, T_i_j_ref=T_i_j)
+    full = dense_pair_factor(KI, KJ, corr, compress=False, **kw)
+    small = dense_pair_factor(KI, KJ, corr, **kw)
+    assert (full.dim(), small.dim()) == (900, 13)
+    for dx in (np.zeros(12), rng.normal(scale=0.02, size=12)):
+        Ti, Tj = T_w_i @ se3_exp(dx[:6]), T_w_j @ se3_exp(dx[6:])
+        v = values_of(Ti, Tj)
+        assert small.error(v) == pytest.approx(full.error(v), rel=1e-12)
+        (A, b), (As, bs) = full.linearize(v).jacobian(), small.linearize(v).jacobian()
+        assert As.shape == (13, 12)
+        H = A.T @ A
+        np.testing.assert_allclose(As.T @ As, H, rtol=0, atol=1e-9 * np.abs(H).max())
+        g = A.T @ b
+        np.testing.assert_allclose(As.T @ bs, g, rtol=0, atol=1e-9 * np.abs(g).max())
+        assert bs @ bs == pytest.approx(b @ b, rel=1e-10)
+    # One free pose against a fixed one: LM ends at the same place with either form.
+    ends, start_j = [], T_w_j @ se3_exp(rng.normal(scale=0.01, size=6))
+    for factor in (full, small):
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(factor)
+        graph.add(gtsam.PriorFactorPose3(KI, gtsam.Pose3(T_w_i),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        ends.append(gtsam.LevenbergMarquardtOptimizer(graph, values_of(T_w_i, start_j)).optimize()
+                    .atPose3(KJ).matrix())
+    np.testing.assert_allclose(ends[1], ends[0], atol=1e-8)
 
 
 @pytest.mark.parametrize("robust", [None, "huber", "cauchy"])
@@ -113,7 +150,7 @@ def test_jacobians_match_gtsam_numerical_derivative(rng, robust):
     P_i, P_j = gtsam.Pose3(T_w_i), gtsam.Pose3(T_w_j)
     num_i = numericalDerivative11(lambda x: whitened(x, P_j), P_i, 1e-6)
     num_j = numericalDerivative11(lambda x: whitened(P_i, x), P_j, 1e-6)
-    A, e = linearized(custom_factor(KI, KJ, model), T_w_i, T_w_j)
+    A, e = linearized(custom_factor(KI, KJ, model, compress=False), T_w_i, T_w_j)
     # IRLS: rows of residual and Jacobian scaled by sqrt(w_k) at the linearisation point.
     e0 = whitened(P_i, P_j).reshape(-1, 3)
     w = robust_weight(resolve_kernel(robust), np.linalg.norm(e0, axis=1) / np.sqrt(scale), 1.5)
