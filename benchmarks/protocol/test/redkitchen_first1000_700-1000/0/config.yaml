@@ -78,5 +78,6 @@ lost_sigma_trans: 0.05
 track_memory: false
 stamp: depth
 prefetch: 2
+keyframe_stride: 2
 covariances: true
 frame_info_scale: 0.15
