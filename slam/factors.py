@@ -301,14 +301,14 @@ def dense_pair_factor(
 COMPRESSED_ROWS = 13
 
 
-def _upper_factor(A: np.ndarray) -> np.ndarray:
-    """Upper-triangular R (n, n) with ``R^T R = A^T A`` for a tall A (m, n): the Cholesky
-    factor of the Gram matrix (a tenth of a QR's time at 6000 x 13), or QR's R where the
-    Gram matrix is not numerically positive definite (a degenerate edge)."""
-    try:
-        return np.linalg.cholesky(A.T @ A).T
-    except np.linalg.LinAlgError:
-        return np.linalg.qr(A, mode="r")
+def _square_root(A: np.ndarray) -> np.ndarray:
+    """R (n, n) with ``R^T R = A^T A`` for a tall A (m, n), from the eigen decomposition of
+    the n x n Gram matrix (``R = sqrt(L) V^T``; tiny negative eigenvalues of rounding are
+    clipped). Any such R gives the same quadratic form; a dense edge's ``[J_i J_j e]`` has
+    rank 7 at most (the two poses' Jacobians of a relative-pose residual are linearly
+    dependent), so Cholesky would fail and a QR of the 3M rows costs ten times more."""
+    lam, V = np.linalg.eigh(A.T @ A)
+    return np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
 
 
 def custom_factor(key_i: int, key_j: int, residual: DensePairResidual, *,
@@ -317,8 +317,8 @@ def custom_factor(key_i: int, key_j: int, residual: DensePairResidual, *,
 
     ``compress=False``: the factor returns the 3M whitened residuals (``Unit(3M)`` noise).
     ``compress=True`` (the backend's): the same factor in 13 rows. Where GTSAM linearises,
-    the stacked ``[J_i J_j e]`` (3M, 13) is replaced by an upper-triangular R with
-    ``R^T R = [J e]^T [J e]`` (the R of its QR decomposition, ``[J e] = Q R``):
+    the stacked ``[J_i J_j e]`` (3M, 13) is replaced by a 13 x 13 R with
+    ``R^T R = [J e]^T [J e]`` (``_square_root``; e.g. the R of its QR decomposition):
     ``||J dx + e||^2 = ||R_J dx + r||^2`` for every ``dx``, so the
     linear factor (information, gradient and error) is the same, while the Gaussian factor
     iSAM2 keeps for every edge is 13 x 12 instead of 3M x 12 (0.58 MB per 2000-point edge:
@@ -343,7 +343,7 @@ def custom_factor(key_i: int, key_j: int, residual: DensePairResidual, *,
             short = np.zeros(rows)
             short[0] = np.linalg.norm(out)
             return short
-        R = _upper_factor(np.concatenate([J_i, J_j, out[:, None]], axis=1))
+        R = _square_root(np.concatenate([J_i, J_j, out[:, None]], axis=1))
         H[0], H[1] = np.ascontiguousarray(R[:, :6]), np.ascontiguousarray(R[:, 6:12])
         return np.ascontiguousarray(R[:, 12])
 

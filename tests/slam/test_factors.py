@@ -317,13 +317,13 @@ def test_invalid_inputs_raise_slam_error(rng):
         dense_pair_factor(KI, KJ, corr, edge_robust="cauchy")
 
 
-def test_upper_factor_reproduces_the_gram_matrix_also_when_it_is_singular(rng):
-    from slam.factors import _upper_factor
+def test_square_root_reproduces_the_gram_matrix_also_when_it_is_singular(rng):
+    from slam.factors import _square_root
 
     A = rng.normal(size=(600, 13))
     singular = A.copy()
-    singular[:, 12] = 0.0  # a zero residual column: Cholesky fails, QR takes over
+    singular[:, 6:12] = A[:, :6] @ rng.normal(size=(6, 6))  # dependent blocks, as J_i, J_j
     for M in (A, singular):
-        R = _upper_factor(M)
-        assert R.shape == (13, 13) and np.allclose(R, np.triu(R))
+        R = _square_root(M)
+        assert R.shape == (13, 13)
         np.testing.assert_allclose(R.T @ R, M.T @ M, atol=1e-9 * np.abs(M.T @ M).max())
