@@ -231,14 +231,14 @@ class Progress:
         self.count = 0
         self.total = 0
 
-    def factory(self, label: str, total: int):
+    def factory(self, schemes: tuple[str, ...], total: int):
         """``run_comparison``'s progress factory: counts frames, draws a bar if asked."""
-        self.schemes, self.count, self.total = label.split(","), 0, int(total)
+        self.schemes, self.count, self.total = list(schemes), 0, int(total)
         bar = None
         if self.bars:
             from tqdm import tqdm
 
-            desc = label if len(self.schemes) == 1 else f"{len(self.schemes)} schemes"
+            desc = schemes[0] if len(schemes) == 1 else f"{len(schemes)} schemes"
             bar = tqdm(total=total, desc=desc, unit="frame", leave=True)
         progress = self
 

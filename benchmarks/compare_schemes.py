@@ -299,10 +299,12 @@ def run(args, *, command: str) -> int:
 
 
 def _postfix_factory(bar, task: Task):
-    def factory(scheme, total):
-        def progress(count, result):
+    def factory(schemes, total):
+        label = schemes[0] if len(schemes) == 1 else f"{len(schemes)} schemes"
+
+        def progress(count, step):
             if count == total or count % 10 == 0:
-                bar.set_postfix_str(f"{task.sequence}/{task.seed_label} {scheme} "
+                bar.set_postfix_str(f"{task.sequence}/{task.seed_label} {label} "
                                     f"{count}/{total}")
 
         return progress

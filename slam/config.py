@@ -35,7 +35,7 @@ from slam.backend import BackendConfig
 from slam.errors import (
     ConfigError,
     check_bool,
-    check_choice,
+    check_enum,
     check_int,
     check_real,
     check_type,
@@ -125,8 +125,7 @@ class PipelineConfig:
         check_real(self, "lost_sigma_rot", gt=0)
         check_real(self, "lost_sigma_trans", gt=0)
         check_bool(self, "track_memory")
-        check_choice(self, "stamp", STAMP_CLOCKS)
-        object.__setattr__(self, "stamp", StampClock(self.stamp))
+        check_enum(self, "stamp", StampClock)
         check_int(self, "prefetch", ge=0)
         check_int(self, "keyframe_stride", ge=1)
         check_bool(self, "covariances")

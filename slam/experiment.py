@@ -147,7 +147,7 @@ def check_schemes(schemes: Sequence[str], prediction) -> None:
 
 def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | Path, *,
                    config: PipelineConfig | None = None,
-                   progress_factory: Callable[[str, int], Callable] | None = None,
+                   progress_factory: Callable[[tuple[str, ...], int], Callable] | None = None,
                    sequence_name: str = "",
                    metadata: Mapping | None = None,
                    map_config=None, recorder=None) -> dict[str, dict]:
@@ -160,9 +160,9 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
             scheme the predictor's output supports.
         out_dir: output folder (created).
         config: pipeline configuration; the scheme is substituted per run.
-        progress_factory: ``(label, n_frames) -> callback(count, step)`` for a progress bar,
-            called once (label: the schemes, comma-separated; the schemes run in lockstep);
-            ``step`` maps scheme -> ``FrameResult``; the callback may have ``close()``.
+        progress_factory: ``(schemes, n_frames) -> callback(count, step)`` for a progress
+            bar, called once with the schemes (a tuple; they run in lockstep); ``step``
+            maps scheme -> ``FrameResult``; the callback may have ``close()``.
         sequence_name: name written in results.json / results.md (default: the path).
         metadata: extra JSON-safe entries for results.json's header (e.g. the task that
             made it, so a resumable driver can recognise its own results).
@@ -210,12 +210,12 @@ def run_comparison(sequence, predictor, schemes: Sequence[str], out_dir: str | P
 
         def on_frame(scheme, frame, pred, result):
             recorder.frame(scheme, frame, pred, result, scheme_options=options[scheme])
-    cb = progress_factory(",".join(schemes), len(sequence)) if progress_factory else None
+    cb = progress_factory(tuple(schemes), len(sequence)) if progress_factory else None
     try:
         finished = run_lockstep(sequence, predictor,
                                 {scheme: with_scheme(config, scheme) for scheme in schemes},
                                 out_dir=out_dir, on_frame=on_frame,
-                                progress=(lambda n, step: cb(n, step)) if cb else None)
+                                progress=cb)
     finally:
         if cb is not None and hasattr(cb, "close"):
             cb.close()

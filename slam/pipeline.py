@@ -576,6 +576,24 @@ class Session:
             self._memory = False
 
 
+def _predictions(frames: Iterable[Frame], predictor, depth: int,
+                 prepare: Callable | None = None):
+    """(frame, prediction, seconds) for every frame, ``depth`` frames read and predicted
+    ahead in a background thread (0: in the caller's); ``prepare`` (if given) is applied
+    there too and counted in the seconds. Prediction runs with the read-ahead, so a learned
+    predictor (torch releases the GIL) works on the next frames while the caller tracks.
+    The caller closes the returned iterator (``close()``) when done."""
+    def predicted():
+        for frame in frames:
+            t = time.perf_counter()
+            pred = predictor.predict(frame)
+            if prepare is not None:
+                pred = prepare(pred)
+            yield frame, pred, time.perf_counter() - t
+
+    return prefetch(predicted(), depth) if depth > 0 else predicted()
+
+
 def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None = None, *,
              trajectory_path: str | Path | None = None,
              covariance_path: str | Path | None = None,
@@ -598,16 +616,7 @@ def run_slam(frames: Iterable[Frame], predictor, config: PipelineConfig | None =
     session = Session(config, trajectory_path=trajectory_path,
                       covariance_path=covariance_path)
 
-    def predicted(frames):
-        # Prediction runs with the read-ahead, so a learned predictor (torch releases the
-        # GIL) works on the next frames while this thread tracks.
-        for frame in frames:
-            t = time.perf_counter()
-            pred = session.prepare(predictor.predict(frame))
-            yield frame, pred, time.perf_counter() - t
-
-    depth = session.config.prefetch
-    source = prefetch(predicted(frames), depth) if depth > 0 else predicted(frames)
+    source = _predictions(frames, predictor, session.config.prefetch, session.prepare)
     try:
         for frame, pred, predict_seconds in source:
             res = session.step(frame, pred, predict_seconds=predict_seconds)
@@ -661,15 +670,7 @@ def run_lockstep(frames: Iterable[Frame], predictor, configs: Mapping[str, Pipel
                                  covariance_path=folder / "covariances.txt" if folder else None,
                                  keyframes=store)
     own = dict.fromkeys(sessions, 0.0)  # each session's own seconds (steps and finish)
-
-    def predicted(frames):
-        for frame in frames:
-            t = time.perf_counter()
-            pred = predictor.predict(frame)
-            yield frame, pred, time.perf_counter() - t
-
-    depth = max(config.prefetch for config in configs.values())
-    source = prefetch(predicted(frames), depth) if depth > 0 else predicted(frames)
+    source = _predictions(frames, predictor, max(c.prefetch for c in configs.values()))
     predict_total = 0.0
     n_frames = 0
     try:

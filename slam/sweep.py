@@ -665,9 +665,9 @@ def run_task(task: SweepTask, *, counter=None, threads: int | None = None) -> Ta
 def _counter_factory(counter, every: int = 10):
     """``run_comparison``'s progress factory feeding ``counter`` with the frames tracked,
     summed over the schemes (they run in lockstep: each frame counts once per scheme)."""
-    def factory(label, total):
+    def factory(schemes, total):
         sent = [0]
-        k = len(label.split(","))
+        k = len(schemes)
 
         def progress(n, step):
             if n - sent[0] >= every or n == total:
