@@ -22,40 +22,24 @@ naming the partial trajectory, and exit codes 130 / 143.
 
 from __future__ import annotations
 
+import argparse
+import contextlib
+import logging
 import os
 import signal
 import sys
+import threading
+from pathlib import Path
 
-
-def _exit_interrupted(signum, frame):  # pragma: no cover - runs in a subprocess
-    """SIGINT / SIGTERM before the run's own handlers are in place (Python still importing
-    numpy, torch, ...): one line and exit 128 + signal, never a KeyboardInterrupt
-    traceback; nothing has been written yet."""
-    os.write(2, b"interrupted before the run started\n")
-    os._exit(128 + signum)
-
-
-def install_early_handlers() -> None:
-    """SIGINT / SIGTERM end the process with one line until the run's own handlers are in
-    place (called first by the scripts, before the heavy imports)."""
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, _exit_interrupted)
-
-
-import argparse  # noqa: E402
-import contextlib  # noqa: E402
-import logging  # noqa: E402
-import threading  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-from datasets.cli import ArgumentParser  # noqa: E402
-from datasets.defaults import (  # noqa: E402, F401 (default_sequence: for callers)
+from datasets.cli import ArgumentParser
+from datasets.defaults import (  # noqa: F401 (default_sequence: for callers)
     DEFAULT_CACHE,
     DEFAULT_SYNTHETIC,
     MAX_SYNTHETIC_FRAMES,
     default_folder,
     default_sequence,
 )
+from trust3r_cli.scripts import install_early_handlers
 
 PROG = "trust3r-slam"
 #: The source checkout this module runs from (its root holds pyproject.toml), or None when

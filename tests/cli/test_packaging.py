@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 
+from trust3r_cli.scripts import COMMANDS
+
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10
@@ -78,8 +80,9 @@ def test_the_wheel_holds_every_module_and_the_checkpoints_and_nothing_else(wheel
 
 @pytest.mark.parametrize("name", sorted(_scripts()))
 def test_each_console_script_shows_its_help_in_process(name, capsys):
-    module, _, _ = _scripts()[name].partition(":")
-    main = importlib.import_module(module).main
+    module, _, function = _scripts()[name].partition(":")
+    assert module == "trust3r_cli.scripts"
+    main = importlib.import_module(f"trust3r_cli.{COMMANDS[function]}").main
     with pytest.raises(SystemExit) as info:
         main(["--help"])
     assert info.value.code == 0
