@@ -16,7 +16,10 @@ Console scripts (``pyproject.toml``) and the older forms that stay:
   (``python -m datasets.synthetic``).
 
 Each module's ``main(argv=None) -> int`` runs the command in-process and returns its exit
-code; the console scripts call ``script()`` (``main``, then ``sys.exit``). This package is
+code. The console scripts enter through ``trust3r_cli.scripts`` (one light function per
+command), which imports the command's module under early signal handlers, so that a Ctrl-C
+while torch is still importing is one line and exit code 130, then runs its ``main`` and
+exits with its code. This package is
 the top layer (``tests/test_layers.py``): it may import every other package and none
 imports it, except the ``if __name__ == "__main__":`` blocks that keep the ``python -m``
 forms working.
