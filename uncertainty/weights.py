@@ -1019,7 +1019,9 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
 #: (``niw_anchored_unscaled`` 0.857, ``niw_anchored`` 0.949, ``niw_epi`` 0.934, ``conf``
 #: 1.152; ``benchmarks/protocol/train_select_anchored/compare.md``). ``niw_axial`` for
 #: other NIW predictions (the earlier heads) was chosen the same way against ``conf``
-#: (``benchmarks/protocol/train_select/compare.md``).
+#: (``benchmarks/protocol/train_select/compare.md``). On the test sequences
+#: ``sensor_adaptive`` has a lower per-frame RPE than ``sensor`` but not a lower ATE
+#: (``benchmarks/RESULTS.md``, "Five more synthetic test sequences").
 DEFAULT_SCHEMES: tuple[tuple[tuple[str, ...], str], ...] = (
     (("points",) + _NIW + ("frame_var",), "sensor_adaptive"),
     (("points",) + _NIW, "niw_axial"),

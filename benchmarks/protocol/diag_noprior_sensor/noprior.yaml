@@ -1,0 +1,2 @@
+frontend:
+  motion_prior: false
