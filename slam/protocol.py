@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,11 +75,27 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def parse_option(text: str) -> tuple[str, str]:
-    """``"KEY=VALUE"`` -> ``(KEY, VALUE)`` (a predictor option)."""
+def parse_option(text: str) -> tuple[str, str | int | float | bool]:
+    """``"KEY=VALUE"`` -> ``(KEY, VALUE)`` (a predictor option). VALUE is an int when it
+    reads as one (``seed=1``), a float when it reads as one (``min_depth=0.3``), a bool for
+    ``true`` / ``false``, else the string (``checkpoint_dir=DIR``)."""
     key, sep, value = text.partition("=")
-    if not sep or not key:
+    if not sep or not key.strip():
         raise SlamError(f"--predictor-option {text!r}: expected KEY=VALUE")
+    key = key.strip()
+    if not key.isidentifier():
+        raise SlamError(f"--predictor-option {text!r}: KEY must be an option name")
+    if value.lower() in ("true", "false"):
+        return key, value.lower() == "true"
+    if len(value) <= 20:  # no 4300-digit integers: those stay strings and fail as such
+        for kind in (int, float):
+            try:
+                number = kind(value)
+            except ValueError:
+                continue
+            if kind is float and not math.isfinite(number):
+                break
+            return key, number
     return key, value
 
 
@@ -110,7 +127,7 @@ class Task:
 
 
 def task_metadata(task: Task, *, max_frames: int | None, predictor: str,
-                  predictor_options: Mapping[str, str], resolution: str,
+                  predictor_options: Mapping[str, object], resolution: str,
                   config_path: str | Path | None) -> dict:
     """What identifies a task's results: a results.json with other values is not ours."""
     first, stop = frame_range(task.spec, max_frames)
@@ -138,7 +155,7 @@ def collect(tasks: list[Task], schemes) -> dict[str, dict[str, dict]]:
 
 def run_protocol(*, sequences: Sequence[str], schemes: Sequence[str], reference: str,
                  out: str | Path, seeds: Sequence[int] = (0,), predictor: str = "trust3r",
-                 predictor_options: Mapping[str, str] | None = None,
+                 predictor_options: Mapping[str, object] | None = None,
                  max_frames: int | None = None, resolution: str = "320x240",
                  config_path: str | Path | None = None, n_boot: int = 10000,
                  confidence: float = 0.95, bootstrap: str = "auto",

@@ -1,6 +1,7 @@
 """``trust3r-slam``: uncertainty-weighted RGB-D SLAM on a sequence, one run per weighting scheme.
 
-    trust3r-slam [SEQUENCE] [--predictor NAME] [--schemes a,b,...|standard|all]
+    trust3r-slam [SEQUENCE] [--predictor NAME [--predictor-option KEY=VALUE ...]]
+                 [--schemes a,b,...|standard|all]
                  [--out DIR] [--force] [--first-frame N] [--max-frames N] [--stride K]
                  [--config FILE] [--intrinsics FILE] [--map [--map-voxel M] [--map-max-std M]]
                  [--rerun FILE.rrd] [--rerun-spawn] [--no-plots]
@@ -108,6 +109,10 @@ def parse_args(argv=None, *, prog: str = PROG) -> argparse.Namespace:
                         "sensor (measured depth + Kinect noise model), npz, or another "
                         "registered predictor")
     p.add_argument("--npz-dir", help="folder of per-frame .npz predictions (--predictor npz)")
+    p.add_argument("--predictor-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="predictor option, repeatable: e.g. checkpoint_dir=DIR (heads you "
+                        "trained with trust3r-train), seed=1 (a shipped head seed), "
+                        "method=ensemble; numbers and true/false are typed")
     p.add_argument("--schemes", default="standard",
                    help="weighting schemes: standard (default: the prediction's default "
                         "scheme and the standard baselines), all (every scheme the "
@@ -394,6 +399,7 @@ def _run(args, progress: Progress) -> int:
     from slam.config import PipelineConfig, load_config
     from slam.errors import SlamError
     from slam.experiment import run_comparison
+    from slam.protocol import parse_option
     from uncertainty import weights
     from uncertainty.predictors import make_predictor
 
@@ -418,9 +424,15 @@ def _run(args, progress: Progress) -> int:
     if args.config:
         config = load_config(args.config, base=config)  # scheme_options checked here too
     options = {"folder": args.npz_dir} if args.predictor == "npz" else {}
+    for text in args.predictor_option:
+        key, value = parse_option(text)
+        if key in options:
+            raise SlamError(f"--predictor-option {text!r}: {key} is already set"
+                            + (" (by --npz-dir)" if key == "folder" else ""))
+        options[key] = value
     if args.predictor == "trust3r" and not isinstance(schemes, str) and not any(
             "conf" in weights.scheme_fields(s) for s in schemes):
-        options["conf_source"] = "none"  # no scheme reads conf: skip the confidence head
+        options.setdefault("conf_source", "none")  # no scheme reads conf: skip the conf head
     predictor = make_predictor(args.predictor, **options)
 
     def open_it(path):
@@ -460,7 +472,10 @@ def _run(args, progress: Progress) -> int:
             results = run_comparison(sequence, predictor, schemes, out, config=config,
                                      progress_factory=progress.factory,
                                      sequence_name=sequence.name, map_config=map_config,
-                                     recorder=recorder, plots=not args.no_plots)
+                                     recorder=recorder, plots=not args.no_plots,
+                                     metadata={"predictor_options": {
+                                         k: v for k, v in sorted(options.items())
+                                         if isinstance(v, (str, int, float, bool))}})
         except SlamError as exc:
             if progress.total and progress.count >= progress.total and not progress.started:
                 # Every session waited for a frame to start on and none came; the pipeline's

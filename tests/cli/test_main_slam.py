@@ -146,3 +146,38 @@ def test_help_documents_the_scheme_sets_the_folder_policy_the_map_and_intrinsics
 def test_scheme_set_names_pass_the_option_check(schemes):
     args = main_slam.parse_args(["--schemes", schemes])
     assert main_slam.check_options(args)[1] == schemes
+
+
+def test_predictor_options_reach_the_predictor_typed_and_are_recorded(synthetic_small,
+                                                                      tmp_path):
+    out = tmp_path / "seed1"
+    assert _main([synthetic_small, "--out", out, "--predictor", "trust3r", "--schemes",
+                  "sensor_adaptive", "--predictor-option", "seed=1", "--max-frames", "3",
+                  "--no-progress", "--no-plots"]) == 0
+    header = json.loads((out / "results.json").read_text())
+    assert header["predictor_options"] == {"conf_source": "none", "seed": 1}
+
+
+@pytest.mark.parametrize("option, expected", [
+    ("seed", "expected KEY=VALUE"),
+    ("=3", "expected KEY=VALUE"),
+    ("no such=1", "KEY must be an option name"),
+    ("bogus=1", "unexpected keyword argument 'bogus'"),
+    ("seed=x", "seed: must be an int >= 0"),
+    ("seed=99", "no model 'trust3r_anchored_seed99'"),
+])
+def test_a_bad_predictor_option_is_one_error_line_and_no_output_folder(synthetic_small,
+                                                                       tmp_path, capsys,
+                                                                       option, expected):
+    out = tmp_path / "out"
+    assert _main([synthetic_small, "--out", out, "--predictor", "trust3r",
+                  "--predictor-option", option, "--max-frames", "3", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and expected in err[0], err
+    assert not out.exists()
+
+
+def test_an_npz_folder_given_twice_is_refused(synthetic_small, tmp_path, capsys):
+    assert _main([synthetic_small, "--out", tmp_path / "o", "--predictor", "npz", "--npz-dir",
+                  tmp_path, "--predictor-option", f"folder={tmp_path}", "--no-progress"]) == 1
+    assert "folder is already set (by --npz-dir)" in capsys.readouterr().err
