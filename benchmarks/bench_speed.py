@@ -2,8 +2,8 @@
 milliseconds per component per frame (per-thread CPU clocks) beside wall-clock frames/s,
 each path with its baseline measured in the same run.
 
-    python benchmarks/bench_speed.py [SEQUENCE] [--max-frames N] [--parts sensor,default,lockstep]
-                                     [--workers 2] [--out DIR]
+    python benchmarks/bench_speed.py [SEQUENCE] [--max-frames N] [--workers 2] [--out DIR]
+                                     [--parts sensor,default,lockstep,standard]
 
 SEQUENCE defaults to the shared fr1_rpy subset (``$TRUST3R_DATA``, default ../shared/data),
 read at 320x240. The parts, one after another in this process:
@@ -16,6 +16,9 @@ read at 320x240. The parts, one after another in this process:
   this process (``workers=1``) and in ``--workers`` worker processes; the baseline is the
   default scheme alone (the ``default`` part's run with predict_threads 1, rerun here if
   that part was not asked for).
+- ``standard``: the standard scheme set (``weights.standard_schemes``: what ``trust3r-slam``
+  runs when ``--schemes`` is not given) in lockstep in ``--workers`` processes, against the
+  same baseline.
 
 Components (CPU ms per frame, the calling thread's ``time.thread_time``; nested ones are
 included in their parents): ``Session.step``; ``Tracker.track`` and within it the dense
@@ -247,7 +250,7 @@ def run_parts(args) -> list[dict]:
                        lambda: run_slam(frames, pred, with_scheme(base, "sensor")), n, pred,
                        baseline=peer))
     one = None
-    if parts & {"default", "lockstep"}:
+    if parts & {"default", "lockstep", "standard"}:
         pred = TimedPredictor(make_predictor("trust3r"))
         first = pred.inner.predict(frames[0])
         default = weights.default_scheme(first)
@@ -266,6 +269,13 @@ def run_parts(args) -> list[dict]:
             report(measure(f"{len(schemes)} schemes in lockstep, workers={workers}",
                            lambda configs=configs: run_lockstep(frames, pred, configs), n,
                            pred, baseline=one["label"]))
+    if "standard" in parts:  # what trust3r-slam runs by default: the standard set
+        standard = weights.standard_schemes(first)
+        configs = {s: with_scheme(replace(base, workers=args.workers), s) for s in standard}
+        report(measure(f"standard set ({len(standard)} schemes) in lockstep, "
+                       f"workers={args.workers}",
+                       lambda: run_lockstep(frames, pred, configs), n, pred,
+                       baseline=one["label"]))
     for row in rows:
         row.pop("results", None)
     return rows
@@ -313,14 +323,15 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("sequence", nargs="?", default=str(RPY), help="TUM folder (fr1_rpy subset)")
     p.add_argument("--max-frames", type=int, default=None, help="use the first N frames")
-    p.add_argument("--parts", default="sensor,default,lockstep",
-                   help="comma-separated: sensor, default, lockstep (%(default)s)")
+    p.add_argument("--parts", default="sensor,default,lockstep,standard",
+                   help="comma-separated: sensor, default, lockstep, standard (%(default)s)")
     p.add_argument("--workers", type=int, default=2, help="worker processes of the lockstep")
     p.add_argument("--out", help="folder for bench_speed.json")
     args = p.parse_args(argv)
-    unknown = set(args.parts.split(",")) - {"sensor", "default", "lockstep"}
+    unknown = set(args.parts.split(",")) - {"sensor", "default", "lockstep", "standard"}
     if unknown:
-        p.error(f"--parts: unknown {sorted(unknown)}; valid: sensor, default, lockstep")
+        p.error(f"--parts: unknown {sorted(unknown)}; valid: sensor, default, lockstep, "
+                "standard")
     print(f"machine: {cpu_model()}, {os.cpu_count()} cores, Python {platform.python_version()};"
           f" load average {load():.2f}", flush=True)
     t0 = time.perf_counter()

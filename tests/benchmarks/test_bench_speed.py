@@ -20,3 +20,13 @@ def test_the_sensor_part_times_every_component(synthetic_small, tmp_path, capsys
     assert set(ms) <= set(labels)
     assert ms["Session.step"] >= ms["dense alignment (Tracker.align)"] >= ms["- _weigh"] > 0
     assert "| (B) sensor path" in capsys.readouterr().out
+
+
+def test_the_standard_part_runs_the_standard_set_against_the_default_scheme(synthetic_small,
+                                                                           tmp_path):
+    assert bench_speed.main([str(synthetic_small), "--max-frames", "3", "--parts", "standard",
+                             "--workers", "1", "--out", str(tmp_path)]) == 0
+    one, standard = json.loads((tmp_path / "bench_speed.json").read_text())["rows"]
+    assert one["label"].startswith("default path (trust3r, sensor_adaptive)")
+    assert standard["label"].startswith("standard set (6 schemes) in lockstep")
+    assert standard["baseline"] == one["label"] and standard["frames"] == 3
