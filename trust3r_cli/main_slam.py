@@ -58,8 +58,9 @@ log = logging.getLogger(PROG)
 EPILOG = """\
 schemes:
   standard (the default): the prediction's default scheme
-    (uncertainty.weights.default_scheme), then those of sensor, sensor_adaptive, conf,
-    uniform, niw_epi that the prediction supports (uncertainty.weights.STANDARD_SCHEMES);
+    (uncertainty.weights.default_scheme), then those of sensor, sensor_adaptive,
+    niw_anchored, conf, uniform, niw_epi that the prediction supports
+    (uncertainty.weights.STANDARD_SCHEMES);
   all: every scheme the prediction supports; or a comma-separated list of names.
 
 output folder (--out DIR):

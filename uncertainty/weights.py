@@ -1011,19 +1011,25 @@ SCHEMES: Mapping[str, Scheme] = MappingProxyType(
 
 
 #: The scheme a prediction is tracked with when the user names none, by the fields it
-#: carries (first match wins). ``sensor_adaptive`` for the anchored Trust3R predictions
-#: (those with a frame noise scale) and for plain points was chosen on training data only
-#: (7-Scenes redkitchen 0-299 and 300-599, synthetic training seed 1000, head seeds 0-2),
-#: with the tracking configuration and its calibration frozen and before any test run: the
-#: lowest geometric-mean ATE ratio to ``sensor`` of the seven candidates, 0.841
-#: (``niw_anchored_unscaled`` 0.857, ``niw_anchored`` 0.949, ``niw_epi`` 0.934, ``conf``
-#: 1.152; ``benchmarks/protocol/train_select_anchored/compare.md``). ``niw_axial`` for
-#: other NIW predictions (the earlier heads) was chosen the same way against ``conf``
-#: (``benchmarks/protocol/train_select/compare.md``). On the test sequences
-#: ``sensor_adaptive`` has a lower per-frame RPE than ``sensor`` but not a lower ATE
-#: (``benchmarks/RESULTS.md``, "Five more synthetic test sequences").
+#: carries (first match wins), chosen on training data only, by a rule stated before the
+#: runs: the lowest geometric mean over the training sequences of the ATE ratio to
+#: ``sensor`` (each sequence weighs once). For the anchored Trust3R predictions (those with
+#: a frame noise scale): ``niw_anchored_unscaled`` (the learned per-point scale in absolute
+#: units with the motion prior), 0.935 over 8 training sequences (7-Scenes redkitchen
+#: 0-299, 300-599; synthetic training seeds 1000-1005; head seeds 0-2), against ``sensor``
+#: 1.000, ``niw_anchored`` 1.026, ``sensor_adaptive`` 1.078
+#: (``benchmarks/protocol/train_select_more/RULE.md``). For plain points:
+#: ``sensor_adaptive``, 0.930 against ``sensor`` on the ``sensor`` predictor's points of the
+#: same 8 sequences (``benchmarks/protocol/train_select_more_sensor``). A first selection on
+#: 3 of those sequences had picked ``sensor_adaptive`` for both
+#: (``benchmarks/protocol/train_select_anchored``); the larger one replaced it after the
+#: test runs had shown its ATE gain did not hold (``benchmarks/RESULTS.md``, "Five more
+#: synthetic test sequences"; no test run entered either selection). On the test sequences
+#: neither default has a lower ATE than ``sensor``; both have a lower per-frame RPE.
+#: ``niw_axial`` for other NIW predictions (the earlier heads) was chosen the same way
+#: against ``conf`` (``benchmarks/protocol/train_select/compare.md``).
 DEFAULT_SCHEMES: tuple[tuple[tuple[str, ...], str], ...] = (
-    (("points",) + _NIW + ("frame_var",), "sensor_adaptive"),
+    (("points",) + _NIW + ("frame_var",), "niw_anchored_unscaled"),
     (("points",) + _NIW, "niw_axial"),
     (("cov",), "hetero"),
     (("var",), "hetero"),

@@ -27,6 +27,6 @@ def test_the_standard_part_runs_the_standard_set_against_the_default_scheme(synt
     assert bench_speed.main([str(synthetic_small), "--max-frames", "3", "--parts", "standard",
                              "--workers", "1", "--out", str(tmp_path)]) == 0
     one, standard = json.loads((tmp_path / "bench_speed.json").read_text())["rows"]
-    assert one["label"].startswith("default path (trust3r, sensor_adaptive)")
-    assert standard["label"].startswith("standard set (6 schemes) in lockstep")
+    assert one["label"].startswith("default path (trust3r, niw_anchored_unscaled)")
+    assert standard["label"].startswith("standard set (7 schemes) in lockstep")
     assert standard["baseline"] == one["label"] and standard["frames"] == 3

@@ -353,7 +353,7 @@ def test_a_frame_noise_scale_is_read_and_checked(tmp_path):
     folder, path = _write(tmp_path, arrays)
     pred = _load(folder)
     assert pred.frame_var == 1.7
-    assert W.default_scheme(pred) == "sensor_adaptive"
+    assert W.default_scheme(pred) == "niw_anchored_unscaled"
     for bad in (np.float64(0.0), np.float64(np.nan), np.ones(2), np.array("x")):
         folder, path = _write(tmp_path, {**_good(), "frame_var": bad})
         with pytest.raises(PredictorError, match="'frame_var'"):

@@ -191,7 +191,7 @@ def test_default_scheme_follows_the_fields_a_prediction_carries():
     assert W.default_scheme({"points": niw_fields["points"]}) == "sensor_adaptive"
     # The anchored Trust3R predictions carry a frame noise scale.
     anchored = {**niw_fields, "frame_var": np.ones(4)}
-    assert W.default_scheme(anchored) == "sensor_adaptive"
+    assert W.default_scheme(anchored) == "niw_anchored_unscaled"
     for _, scheme in W.DEFAULT_SCHEMES:
         assert scheme in W.SCHEMES
 
@@ -626,9 +626,10 @@ def test_the_standard_set_is_the_default_then_the_baselines_the_prediction_suppo
     assert W.standard_schemes(niw) == ["niw_axial", "sensor", "sensor_adaptive",
                                        "niw_anchored", "conf", "uniform", "niw_epi"]
     anchored = {**niw, "frame_var": np.ones(4)}
-    assert W.standard_schemes(anchored) == ["sensor_adaptive", "sensor", "niw_anchored",
-                                            "conf", "uniform", "niw_epi"]
-    assert W.default_scheme(anchored) == "sensor_adaptive"
+    assert W.standard_schemes(anchored) == ["niw_anchored_unscaled", "sensor",
+                                            "sensor_adaptive", "niw_anchored", "conf",
+                                            "uniform", "niw_epi"]
+    assert W.default_scheme(anchored) == "niw_anchored_unscaled"
     # A depth-only prediction: its default (sensor_adaptive) once, then what it supports.
     assert W.standard_schemes({"points": p["points"]}) == ["sensor_adaptive", "sensor",
                                                            "uniform"]
