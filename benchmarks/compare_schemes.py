@@ -19,37 +19,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-# The spec syntax, the resumable-task check, the statistics and the report, re-exported
-# here for callers of this script's module.
-from slam.comparison import (  # noqa: E402, F401
-    CALIBRATION,
-    CALIBRATION_NOTE,
-    METRICS,
-    NO_SEED,
-    SequenceSpec,
-    aggregate,
-    collect_values,
-    frame_range,
-    make_seeded_predictor,
-    mean_std_table_markdown,
-    open_spec,
-    parse_resolution,
-    parse_spec,
-    ratio_table_markdown,
-    results_done,
-    sequence_name,
-    shown_metrics,
-    synthetic_folder,
-)
-from slam.protocol import (  # noqa: E402, F401
-    Task,
-    collect,
-    parse_seeds,
-    report_markdown,
-    task_done,
-    task_metadata,
-    write_report,
-)
 from trust3r_cli import main_compare  # noqa: E402
 
 PROG = "python benchmarks/compare_schemes.py"

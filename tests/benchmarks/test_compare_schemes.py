@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import compare_schemes as cs
 from datasets.tum import TumSequence
+from slam import comparison
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "benchmarks" / "compare_schemes.py"
@@ -59,7 +60,7 @@ def test_cli_writes_the_comparison_resumes_and_its_ratios_follow_the_runs(
                                                  *map(str, args)]) + " --no-progress`"
     assert "### seq_10-20" in md
 
-    for metric in cs.METRICS:
+    for metric in comparison.METRICS:
         expected = _ratios_from_results(out, metric, "uniform")
         for scheme in SCHEMES:
             got = report["ratios"][metric][scheme]
@@ -126,18 +127,18 @@ def test_seeded_predictor_gives_one_run_per_seed_and_a_synthetic_spec_uses_the_c
 
 
 def test_specs_parse_and_a_range_selects_those_frames(synthetic_small):
-    assert cs.parse_spec("synthetic:3:120") == cs.SequenceSpec(
+    assert comparison.parse_spec("synthetic:3:120") == comparison.SequenceSpec(
         "synthetic:3:120", synthetic_seed=3, synthetic_frames=120)
-    spec = cs.parse_spec("/data/kitchen@700:1000")
+    spec = comparison.parse_spec("/data/kitchen@700:1000")
     assert (spec.path, spec.first, spec.stop) == (Path("/data/kitchen"), 700, 1000)
-    assert cs.parse_spec("/data/kitchen@700:").stop is None
-    assert cs.parse_spec("/odd@name/seq").path == Path("/odd@name/seq")
-    assert cs.sequence_name(spec, spec.path, max_frames=50) == "kitchen_700-750"
-    assert cs.sequence_name(cs.parse_spec("/a/b"), Path("/a/b"), None) == "b"
+    assert comparison.parse_spec("/data/kitchen@700:").stop is None
+    assert comparison.parse_spec("/odd@name/seq").path == Path("/odd@name/seq")
+    assert comparison.sequence_name(spec, spec.path, max_frames=50) == "kitchen_700-750"
+    assert comparison.sequence_name(comparison.parse_spec("/a/b"), Path("/a/b"), None) == "b"
 
     full = TumSequence(synthetic_small, resize=(320, 240))
-    part = cs.open_spec(cs.parse_spec(f"{synthetic_small}@5:30"), folder=synthetic_small,
-                        max_frames=4, resolution=(320, 240))
+    part = comparison.open_spec(comparison.parse_spec(f"{synthetic_small}@5:30"),
+                                folder=synthetic_small, max_frames=4, resolution=(320, 240))
     assert len(part) == 4
     np.testing.assert_array_equal([f.timestamp for f in part], full.timestamps[5:9])
     np.testing.assert_array_equal(part[0].rgb, full[5].rgb)
