@@ -38,7 +38,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -62,10 +61,10 @@ from datasets.frame import Frame
 from datasets.tum import (
     MAX_DIFFERENCE,
     ImageReader,
+    TimedFrames,
     associate,
     check_frame_index,
     check_selection,
-    interpolate_poses,
     read_trajectory,
     select_frames,
 )
@@ -196,7 +195,7 @@ def _camera_from_info(path: Path, msg) -> CameraIntrinsics:
                             height=int(msg.height), dist=dist)
 
 
-class BagSequence:
+class BagSequence(TimedFrames):
     """Lazy reader of a TUM RGB-D ROS 1 bag, with ``TumSequence``'s interface and frames.
 
     Args:
@@ -278,14 +277,9 @@ class BagSequence:
         self._rgb_t.setflags(write=False)
         self._depth_t.setflags(write=False)
 
-        self._gt, self._T_w_c = None, None
         gt, gt_source = self._groundtruth(reader, groundtruth, topics.get(tf_topic), rgb_frame_id)
         if gt is not None:
-            gt[0].setflags(write=False)
-            gt[1].setflags(write=False)
-            self._gt = gt
-            poses, ok = interpolate_poses(gt[0], gt[1], self._rgb_t, max_gap=gt_max_gap)
-            self._T_w_c = [poses[k] if ok[k] else None for k in range(len(ok))]
+            ok = self._set_groundtruth(gt[0], gt[1], gt_max_gap)
             if not ok.any():
                 logger.warning("%s: the ground truth from %s does not cover any frame "
                                "(its poses span [%.6f, %.6f] s, the frames [%.6f, %.6f] s)",
@@ -437,31 +431,6 @@ class BagSequence:
         return self.path.name[: -len(BAG_SUFFIX)] if self.path.name.lower().endswith(
             BAG_SUFFIX) else self.path.name
 
-    @property
-    def timestamps(self) -> np.ndarray:
-        """(N,) float64 rgb time stamps, seconds, of the frames (read-only)."""
-        return self._rgb_t
-
-    @property
-    def depth_timestamps(self) -> np.ndarray:
-        """(N,) float64 time stamps, seconds, of the associated depth images (read-only)."""
-        return self._depth_t
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) float64 intrinsics of the frames as returned (after undistort/resize)."""
-        return self.camera.K
-
-    @property
-    def has_groundtruth(self) -> bool:
-        return self._gt is not None
-
-    @property
-    def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(timestamps (M,) float64 s, T_w_c (M, 4, 4) float64), all of it, read-only; None
-        without ground truth."""
-        return self._gt
-
     def __len__(self) -> int:
         return len(self._rgb_keys)
 
@@ -469,10 +438,6 @@ class BagSequence:
         return f"BagSequence({str(self.path)!r}, frames={len(self)}, camera={self.camera})"
 
     # -- frames
-
-    def __iter__(self) -> Iterator[Frame]:
-        for k in range(len(self)):
-            yield self[k]
 
     def __getitem__(self, index: int) -> Frame:
         import cv2
@@ -490,18 +455,7 @@ class BagSequence:
         rgb, depth, valid_fraction = self._image_reader(depth_encoding).convert(bgr, depth)
         if valid_fraction == 0.0:
             logger.warning("%s frame %d: depth image has no valid pixel", self.name, k)
-        return Frame(
-            index=k,
-            timestamp=float(self._rgb_t[k]),
-            rgb=rgb,
-            depth=depth,
-            K=self.camera.K,
-            T_w_c=None if self._T_w_c is None or self._T_w_c[k] is None else self._T_w_c[k].copy(),
-            depth_timestamp=float(self._depth_t[k]),
-            rgb_path=str(self.path),
-            depth_path=str(self.path),
-            depth_valid_fraction=valid_fraction,
-        )
+        return self._frame(k, rgb, depth, valid_fraction, str(self.path), str(self.path))
 
 
 def _tf_chain(path: Path, reader, topic: _Topic, camera_frame: str):

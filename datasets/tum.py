@@ -752,7 +752,78 @@ def _resolve_camera(path: Path, intrinsics) -> tuple[CameraIntrinsics, str]:
     return camera, "folder name" if known else "TUM default"
 
 
-class TumSequence:
+class TimedFrames:
+    """What a TUM-clocked sequence is the same for as a folder (``TumSequence``) and as a
+    bag (``datasets.rosbag.BagSequence``): the frames' rgb and depth time stamps, the ground
+    truth interpolated at the rgb times, the metadata properties, iteration and the
+    ``Frame`` of an index. A subclass sets ``camera``, ``_rgb_t`` and ``_depth_t`` (read-only
+    arrays) and calls ``_set_groundtruth`` (or leaves ``_gt`` / ``_T_w_c`` None)."""
+
+    camera: CameraIntrinsics
+    _rgb_t: np.ndarray
+    _depth_t: np.ndarray
+    _gt: tuple[np.ndarray, np.ndarray] | None = None
+    _T_w_c: list[np.ndarray | None] | None = None
+
+    def _set_groundtruth(self, gt_t: np.ndarray, gt_T: np.ndarray,
+                         max_gap: float) -> np.ndarray:
+        """Keep the ground truth (made read-only) and interpolate it at the rgb times
+        (``interpolate_poses``); returns the (N,) bool mask of frames that got a pose."""
+        gt_t.setflags(write=False)
+        gt_T.setflags(write=False)
+        self._gt = (gt_t, gt_T)
+        poses, ok = interpolate_poses(gt_t, gt_T, self._rgb_t, max_gap=max_gap)
+        self._T_w_c = [poses[k] if ok[k] else None for k in range(len(ok))]
+        return ok
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """(N,) float64 rgb time stamps, seconds, of the frames (read-only)."""
+        return self._rgb_t
+
+    @property
+    def depth_timestamps(self) -> np.ndarray:
+        """(N,) float64 time stamps, seconds, of the associated depth images (read-only)."""
+        return self._depth_t
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) float64 intrinsics of the frames as returned (after undistort/resize)."""
+        return self.camera.K
+
+    @property
+    def has_groundtruth(self) -> bool:
+        return self._gt is not None
+
+    @property
+    def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(timestamps (M,) float64 s, T_w_c (M, 4, 4) float64) of the ground truth, all of
+        it (not cut to the frames), read-only; None without ground truth."""
+        return self._gt
+
+    def __iter__(self) -> Iterator[Frame]:
+        for k in range(len(self)):
+            yield self[k]
+
+    def _frame(self, k: int, rgb: np.ndarray, depth: np.ndarray, valid_fraction: float,
+               rgb_path: str, depth_path: str) -> Frame:
+        """Frame ``k`` with these images: its time stamps and ground-truth pose."""
+        T = None if self._T_w_c is None else self._T_w_c[k]
+        return Frame(
+            index=k,
+            timestamp=float(self._rgb_t[k]),
+            rgb=rgb,
+            depth=depth,
+            K=self.camera.K,
+            T_w_c=None if T is None else T.copy(),
+            depth_timestamp=float(self._depth_t[k]),
+            rgb_path=rgb_path,
+            depth_path=depth_path,
+            depth_valid_fraction=valid_fraction,
+        )
+
+
+class TumSequence(TimedFrames):
     """Lazy, streaming reader of a TUM RGB-D sequence folder.
 
     Images are read when a frame is indexed and never cached, so memory does not grow with
@@ -823,8 +894,6 @@ class TumSequence:
         self._rgb_t.setflags(write=False)
         self._depth_t.setflags(write=False)
 
-        self._gt = None
-        self._T_w_c = None
         gt_file = self.path / "groundtruth.txt"
         if gt_file.is_file():
             gt_t, gt_T = read_trajectory(gt_file, duplicates="keep_last")
@@ -834,11 +903,7 @@ class TumSequence:
                 logger.warning("%s: %d pose; at least 2 are needed to evaluate, so frames get "
                                "no ground truth", gt_file, gt_t.size)
             else:
-                gt_t.setflags(write=False)
-                gt_T.setflags(write=False)
-                self._gt = (gt_t, gt_T)
-                poses, ok = interpolate_poses(gt_t, gt_T, self._rgb_t, max_gap=gt_max_gap)
-                self._T_w_c = [poses[k] if ok[k] else None for k in range(len(ok))]
+                self._set_groundtruth(gt_t, gt_T, gt_max_gap)
         logger.info(
             "%s: %d frames (of %d rgb, %d depth), camera from %s, ground truth: %s",
             self.name, len(self), rgb_t.size, depth_t.size, camera_source,
@@ -852,31 +917,6 @@ class TumSequence:
         """The folder's name, also for a path such as ``.`` (``folder_name``)."""
         return folder_name(self.path)
 
-    @property
-    def timestamps(self) -> np.ndarray:
-        """(N,) float64 rgb time stamps, seconds, of the frames (read-only)."""
-        return self._rgb_t
-
-    @property
-    def depth_timestamps(self) -> np.ndarray:
-        """(N,) float64 time stamps, seconds, of the associated depth images (read-only)."""
-        return self._depth_t
-
-    @property
-    def K(self) -> np.ndarray:
-        """(3, 3) float64 intrinsics of the frames as returned (after undistort/resize)."""
-        return self.camera.K
-
-    @property
-    def has_groundtruth(self) -> bool:
-        return self._gt is not None
-
-    @property
-    def groundtruth(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(timestamps (M,) float64 s, T_w_c (M, 4, 4) float64) of groundtruth.txt, all of
-        it (not cut to the frames), read-only; None without ground truth."""
-        return self._gt
-
     def __len__(self) -> int:
         return len(self._rgb_files)
 
@@ -884,10 +924,6 @@ class TumSequence:
         return f"TumSequence({str(self.path)!r}, frames={len(self)}, camera={self.camera})"
 
     # -- frames
-
-    def __iter__(self) -> Iterator[Frame]:
-        for k in range(len(self)):
-            yield self[k]
 
     def __getitem__(self, index: int) -> Frame:
         k = check_frame_index(index, len(self))
@@ -899,15 +935,4 @@ class TumSequence:
         rgb, depth, valid_fraction = self._images.read(rgb_path, depth_path)
         if valid_fraction == 0.0:
             logger.warning("%s frame %d: depth %s has no valid pixel", self.name, k, depth_path)
-        return Frame(
-            index=k,
-            timestamp=float(self._rgb_t[k]),
-            rgb=rgb,
-            depth=depth,
-            K=self.camera.K,
-            T_w_c=None if self._T_w_c is None or self._T_w_c[k] is None else self._T_w_c[k].copy(),
-            depth_timestamp=float(self._depth_t[k]),
-            rgb_path=str(rgb_path),
-            depth_path=str(depth_path),
-            depth_valid_fraction=valid_fraction,
-        )
+        return self._frame(k, rgb, depth, valid_fraction, str(rgb_path), str(depth_path))
