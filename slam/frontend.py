@@ -963,11 +963,10 @@ def _residual_frame_var(cov: np.ndarray, r: np.ndarray, n: np.ndarray,
 
 
 def _det_adj_trace(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) determinants and adjugate traces ``tr(adj C) = det(C) tr(C^-1)`` of packed rows
-    (6, K)."""
+    """(K,) determinants (``weights.det_rows``) and adjugate traces
+    ``tr(adj C) = det(C) tr(C^-1)`` of packed rows (6, K)."""
     a, b, c, d, e, f = cov
-    cof0, cof1, cof2 = b * c - f * f, a * c - e * e, a * b - d * d
-    return a * cof0 + d * (e * f - d * c) + e * (d * f - b * e), cof0 + cof1 + cof2
+    return uweights.det_rows(cov), (b * c - f * f) + (a * c - e * e) + (a * b - d * d)
 
 
 def _information_invertible(det: np.ndarray, adj_trace: np.ndarray) -> np.ndarray:
