@@ -103,7 +103,7 @@ def parse_resolution(text: str, what: str = "--resolution") -> tuple[int, int]:
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        raise SlamError(f"{what}: expected WxH like 320x240, got {text!r}") from None
+        raise SlamError(f"{what}: expected WxH like 320x240 (two integers), got {text!r}") from None
     if w <= 0 or h <= 0:
         raise SlamError(f"{what}: width and height must be positive, got {text!r}")
     return w, h

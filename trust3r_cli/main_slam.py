@@ -165,15 +165,11 @@ def parse_args(argv=None, *, prog: str = PROG) -> argparse.Namespace:
 
 
 def _resolution(text: str) -> tuple[int, int]:
+    """``slam.comparison.parse_resolution`` within the sides a run can track at."""
+    from slam.comparison import parse_resolution
     from slam.errors import SlamError
 
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise SlamError(f"--resolution: expected WxH like 320x240 (two integers), got {text!r}"
-                        ) from None
-    if w <= 0 or h <= 0:
-        raise SlamError(f"--resolution: width and height must be positive, got {text!r}")
+    w, h = parse_resolution(text)
     if w < MIN_SIDE or h < MIN_SIDE:
         raise SlamError(f"--resolution: {w}x{h} is too small to track; each side must be at "
                         f"least {MIN_SIDE} px")
