@@ -45,6 +45,7 @@ import numpy as np
 import yaml
 
 from datasets import tum
+from datasets.atomic_file import atomic_write_text
 from datasets.camera import TUM_DEFAULT_INTRINSICS, TUM_DEPTH_SCALE, CameraIntrinsics
 from datasets.errors import DatasetError
 from datasets.limits import MAX_SYNTHETIC_FRAMES
@@ -227,10 +228,6 @@ def _write_png(path: Path, image: np.ndarray, compression: int) -> None:
     os.replace(tmp, path)
 
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
 
 
 class _FrameWriter:
@@ -420,8 +417,8 @@ def generate_sequence(
     _prepare_folder(out_dir, overwrite)
     camera = config.camera
     K = camera.K
-    _atomic_text(out_dir / tum.CAMERA_FILE, yaml.safe_dump(camera.to_dict(), sort_keys=False))
-    _atomic_text(out_dir / "synthetic.yaml", yaml.safe_dump(_metadata(plan, frames),
+    atomic_write_text(out_dir / tum.CAMERA_FILE, yaml.safe_dump(camera.to_dict(), sort_keys=False))
+    atomic_write_text(out_dir / "synthetic.yaml", yaml.safe_dump(_metadata(plan, frames),
                                                             sort_keys=False))
     tum.write_trajectory(out_dir / "groundtruth.txt", plan.gt_times, plan.poses(plan.gt_times))
     noise_seed = int(_rng(seed, _STREAM_NOISE_GRID).integers(2**31))

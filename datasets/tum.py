@@ -15,13 +15,13 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path, PurePosixPath
 
 import cv2
 import numpy as np
 
+from datasets.atomic_file import atomic_write_text
 from datasets.camera import CameraIntrinsics, intrinsics_for_sequence, load_intrinsics
 from datasets.errors import (
     AssociationError,
@@ -351,36 +351,6 @@ def _format_lines(t: np.ndarray, T: np.ndarray) -> str:
     )
 
 
-def _process_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-#: Mode of the files the project writes: ``0o666`` less the process umask (read at import),
-#: as ``open()`` would give them. ``tempfile.mkstemp`` creates 0600 files, so atomic writers
-#: set this mode on their temporary file before it replaces the target.
-FILE_MODE = 0o666 & ~_process_umask()
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to a temp file in ``path``'s folder, fsync, then ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.fchmod(fd, FILE_MODE)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        Path(tmp).unlink(missing_ok=True)
-        if isinstance(exc, OSError) and exc.filename is None and exc.errno is not None:
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc  # name the target
-        raise
-
-
 def write_trajectory(path: str | Path, timestamps: np.ndarray, T_w_c: np.ndarray) -> None:
     """Write poses atomically as a TUM trajectory ``t tx ty tz qx qy qz qw``.
 
@@ -398,7 +368,7 @@ def write_trajectory(path: str | Path, timestamps: np.ndarray, T_w_c: np.ndarray
     """
     path = Path(path)
     t, T = _validate_poses(timestamps, T_w_c, what=str(path))
-    _atomic_write_text(path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
+    atomic_write_text(path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
 
 
 class TrajectoryWriter:
@@ -419,7 +389,7 @@ class TrajectoryWriter:
         self._fsync = fsync
         self._last_t: float | None = None
         self._count = 0
-        _atomic_write_text(self.path, TRAJECTORY_HEADER + "\n")
+        atomic_write_text(self.path, TRAJECTORY_HEADER + "\n")
         self._file = open(self.path, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
 
     @property
@@ -464,7 +434,7 @@ class TrajectoryWriter:
         ``T_w_c``; later appends continue after the last of them."""
         self._require_open()
         t, T = _validate_poses(timestamps, T_w_c, what=str(self.path))
-        _atomic_write_text(self.path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
+        atomic_write_text(self.path, TRAJECTORY_HEADER + "\n" + _format_lines(t, T))
         self._file.close()
         self._file = open(self.path, "a", encoding="utf-8", newline="\n")  # noqa: SIM115
         self._last_t = round(float(t[-1]), _TIME_DECIMALS) if len(t) else None

@@ -262,9 +262,9 @@ def _format(stamps: np.ndarray, covs: np.ndarray) -> str:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    from datasets.tum import _atomic_write_text
+    from datasets.atomic_file import atomic_write_text
 
-    _atomic_write_text(path, text)
+    atomic_write_text(path, text)
 
 
 def write_covariances(path: str | Path, stamps: np.ndarray, covs: np.ndarray) -> None:

@@ -19,7 +19,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from datasets.tum import FILE_MODE
+from datasets.atomic_file import FILE_MODE
 
 logger = logging.getLogger(__name__)
 

@@ -28,7 +28,7 @@ def test_written_files_get_the_umask_mode(tmp_path):
 
 
 def test_file_mode_is_666_less_the_umask():
-    from datasets.tum import FILE_MODE
+    from datasets.atomic_file import FILE_MODE
 
     mask = os.umask(0o022)
     os.umask(mask)
