@@ -61,3 +61,27 @@ def seven_scenes_dir() -> Path:
     if not path.is_dir():
         pytest.skip(f"7-Scenes redkitchen frames not found at {path} (set {DATA_ENV})")
     return path
+
+
+# ------------------------------------------------------------- helpers of subprocess tests
+
+
+def poses_written(path: Path) -> int:
+    """Poses in a TUM trajectory file being written (0 while it does not exist yet)."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return 0
+    return sum(1 for line in text.splitlines() if line.strip() and not line.startswith("#"))
+
+
+def catches_signal(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler for ``signum`` (Linux: /proc/PID/status SigCgt;
+    False once the process is gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = next(int(line.split()[1], 16) for line in status.splitlines()
+                if line.startswith("SigCgt:"))
+    return bool(mask >> (signum - 1) & 1)

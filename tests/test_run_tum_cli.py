@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from datasets.tum import read_trajectory
+from tests.conftest import poses_written
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = ("--predictor", "sensor", "--max-frames", 5, "--no-progress")
@@ -137,14 +138,6 @@ def test_a_folder_in_use_by_another_run_is_refused(synthetic_small, tmp_path):
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # free again
 
 
-def _poses_written(path: Path) -> int:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        return 0
-    return sum(1 for line in text.splitlines() if line.strip() and not line.startswith("#"))
-
-
 @pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_an_interrupt_stops_cleanly_with_the_partial_trajectory(synthetic_small, tmp_path,
                                                                 signum, code):
@@ -157,7 +150,7 @@ def test_an_interrupt_stops_cleanly_with_the_partial_trajectory(synthetic_small,
         env=dict(os.environ, OMP_NUM_THREADS="1"))
     try:
         deadline = time.monotonic() + 120
-        while (_poses_written(out / "uniform" / "trajectory.txt") < 3
+        while (poses_written(out / "uniform" / "trajectory.txt") < 3
                and proc.poll() is None and time.monotonic() < deadline):
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be interrupted"

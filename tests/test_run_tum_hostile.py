@@ -18,6 +18,8 @@ import cv2
 import numpy as np
 import pytest
 
+from tests.conftest import catches_signal, poses_written
+
 REPO = Path(__file__).resolve().parents[1]
 FAST = ("--predictor", "sensor", "--max-frames", "5", "--no-progress")
 
@@ -170,17 +172,6 @@ def _cmd(*args):
     return [sys.executable, str(REPO / "run_tum.py"), *map(str, args)]
 
 
-def _catches(pid: int, signum: int) -> bool:
-    """Whether the process has a handler for ``signum`` (Linux: /proc/PID/status SigCgt)."""
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return False
-    mask = next(int(line.split()[1], 16) for line in status.splitlines()
-                if line.startswith("SigCgt:"))
-    return bool(mask >> (signum - 1) & 1)
-
-
 @pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="needs Linux /proc")
 def test_an_interrupt_while_python_is_importing_is_one_line_and_exit_130(synthetic_small,
                                                                          tmp_path):
@@ -191,7 +182,7 @@ def test_an_interrupt_while_python_is_importing_is_one_line_and_exit_130(synthet
         # SIGTERM is caught from run_tum.py's first lines on (Python itself only catches
         # SIGINT): from then on an interrupt is ours, and the imports are still running.
         deadline = time.monotonic() + 60
-        while not _catches(proc.pid, signal.SIGTERM) and time.monotonic() < deadline:
+        while not catches_signal(proc.pid, signal.SIGTERM) and time.monotonic() < deadline:
             time.sleep(0.001)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=120)
@@ -206,14 +197,6 @@ def test_an_interrupt_while_python_is_importing_is_one_line_and_exit_130(synthet
     assert not (out / "results.json").exists()
 
 
-def _poses_written(path: Path) -> int:
-    try:
-        return sum(1 for line in path.read_text().splitlines()
-                   if line.strip() and not line.startswith("#"))
-    except FileNotFoundError:
-        return 0
-
-
 @pytest.mark.parametrize("first, then, code", [(signal.SIGINT, signal.SIGTERM, 130),
                                                (signal.SIGTERM, signal.SIGINT, 143)])
 def test_a_second_signal_is_ignored_until_the_run_has_exited(synthetic_small, tmp_path, first,
@@ -226,7 +209,7 @@ def test_a_second_signal_is_ignored_until_the_run_has_exited(synthetic_small, tm
         env=dict(os.environ, OMP_NUM_THREADS="1"))
     try:
         deadline = time.monotonic() + 120
-        while (_poses_written(out / "uniform" / "trajectory.txt") < 3
+        while (poses_written(out / "uniform" / "trajectory.txt") < 3
                and proc.poll() is None and time.monotonic() < deadline):
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be interrupted"

@@ -16,17 +16,10 @@ from pathlib import Path
 import pytest
 
 from datasets.tum import read_trajectory
+from tests.conftest import poses_written
 
 REPO = Path(__file__).resolve().parents[1]
 MARKER = "TRUST3R_WORKERS_TEST"
-
-
-def _poses_written(path: Path) -> int:
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        return 0
-    return sum(1 for line in text.splitlines() if line.strip() and not line.startswith("#"))
 
 
 def _processes_with(marker: str, command: str = "") -> list[int]:
@@ -70,7 +63,7 @@ def test_an_interrupt_stops_the_workers_and_keeps_every_partial_trajectory(
         env=dict(os.environ, OMP_NUM_THREADS="1", **{MARKER: marker}), start_new_session=True)
     try:
         deadline = time.monotonic() + 180
-        while (_poses_written(out / "uniform" / "trajectory.txt") < 3
+        while (poses_written(out / "uniform" / "trajectory.txt") < 3
                and proc.poll() is None and time.monotonic() < deadline):
             time.sleep(0.05)
         assert proc.poll() is None, "the run ended before it could be interrupted"

@@ -12,16 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from tests.conftest import catches_signal
 from trust3r_cli import scripts
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _catches(pid: int, signum: int) -> bool:
-    """Whether process ``pid`` has a handler installed for ``signum`` (Linux /proc)."""
-    status = Path(f"/proc/{pid}/status").read_text().splitlines()
-    mask = next(int(line.split()[1], 16) for line in status if line.startswith("SigCgt:"))
-    return bool(mask >> (signum - 1) & 1)
 
 
 def _entry(function: str, *argv: str) -> list[str]:
@@ -55,7 +49,7 @@ def test_an_interrupt_while_torch_is_importing_is_one_line_and_exit_130(function
         # SIGTERM is caught once the early handlers are in place (Python itself only
         # catches SIGINT); torch's import (seconds) is still running then.
         deadline = time.monotonic() + 60
-        while (proc.poll() is None and not _catches(proc.pid, signal.SIGTERM)
+        while (proc.poll() is None and not catches_signal(proc.pid, signal.SIGTERM)
                and time.monotonic() < deadline):
             time.sleep(0.001)
         assert proc.poll() is None, "the command ended before it could be interrupted"
