@@ -66,17 +66,14 @@ from pathlib import Path
 
 from datasets import defaults
 from datasets.errors import Trust3RError
-from slam.comparison import (  # noqa: F401 (re-exported for existing callers)
-    CALIBRATION,
+from slam.comparison import (
     CALIBRATION_NOTE,
     METRICS,
     NO_SEED,
     SequenceSpec,
-    aggregate,
     check_options,
     collect_values,
     count,
-    fmt,
     frame_range,
     make_seeded_predictor,
     mean_std_table_markdown,
